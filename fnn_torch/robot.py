@@ -158,6 +158,69 @@ class RobotModel:
         digest.update(repr(self.parents).encode() + repr(self.joint_types).encode())
         return {"name": self.name, "dof": self.dof, "joint_names": list(self.joint_names), "params_hash": digest.hexdigest()[:16]}
 
+    # -- locked joints ----------------------------------------------------------------------
+    def lock_joints(self, locked: dict[str, float]) -> "RobotModel":
+        """The model with some joints welded at fixed positions: ``{joint name: position}``.
+
+        A locked joint becomes a fixed joint at that position; its body is merged into its
+        parent (inertia composed exactly), so the remaining joints see the true dynamics of
+        the arm held in that configuration. This is how the paper's experiment drives only
+        joint 1 of a 6-axis arm. Dynamic parameters may be batched.
+        """
+        unknown = [name for name in locked if name not in self.joint_names]
+        if unknown:
+            raise ValueError(f"cannot lock unknown joint(s) {unknown}; joints of {self.name!r} are {list(self.joint_names)}")
+        if len(locked) >= self.dof:
+            raise ValueError(f"locking {sorted(locked)} would leave robot {self.name!r} with no moving joint")
+        parents = list(self.parents)
+        tree_rot, tree_pos = list(self.tree_rot.unbind(0)), list(self.tree_pos.unbind(0))
+        batch = self.param_batch_shape
+        mass = list(self.mass.expand(*batch, self.dof).unbind(-1))
+        com = list(self.com.expand(*batch, self.dof, 3).unbind(-2))
+        inertia = list(self.inertia.expand(*batch, self.dof, 3, 3).unbind(-3))
+        tool_body, tool_rot, tool_pos = self.tool_body, self.tool_rot, self.tool_pos
+        for i, name in enumerate(self.joint_names):  # parents first, so chains of locked joints collapse
+            if name not in locked:
+                continue
+            qi = torch.as_tensor(float(locked[name]), dtype=self.dtype, device=self.device)
+            R, p = _joint_pose(tree_rot[i], tree_pos[i], self.axis[i], self.joint_types[i], qi)  # body i in its parent
+            lam = parents[i]
+            for c in range(self.dof):
+                if parents[c] == i:
+                    parents[c] = lam
+                    tree_rot[c], tree_pos[c] = R @ tree_rot[c], p + R @ tree_pos[c]
+            if tool_body == i:
+                tool_body, tool_rot, tool_pos = lam, R @ tool_rot, p + R @ tool_pos
+            if lam >= 0:
+                m_sum = mass[lam] + mass[i]
+                c_i = p + (R @ com[i].unsqueeze(-1)).squeeze(-1)
+                c_new = (mass[lam].unsqueeze(-1) * com[lam] + mass[i].unsqueeze(-1) * c_i) / torch.where(m_sum > 0, m_sum, 1.0).unsqueeze(-1)
+                inertia[lam] = (inertia[lam] + _shift(mass[lam], com[lam] - c_new)
+                                + R @ inertia[i] @ R.transpose(-1, -2) + _shift(mass[i], c_i - c_new))
+                mass[lam], com[lam] = m_sum, c_new
+        keep = [i for i, name in enumerate(self.joint_names) if name not in locked]
+        new_index = {old: new for new, old in enumerate(keep)}
+        new_index[-1] = -1
+        idx = torch.tensor(keep, device=self.device)
+        act = Actuators(**{f.name: getattr(self.actuators, f.name)[idx] for f in dataclasses.fields(Actuators)})
+        return dataclasses.replace(
+            self,
+            joint_names=tuple(self.joint_names[i] for i in keep),
+            joint_types=tuple(self.joint_types[i] for i in keep),
+            parents=tuple(new_index[parents[i]] for i in keep),
+            tree_rot=torch.stack([tree_rot[i] for i in keep]),
+            tree_pos=torch.stack([tree_pos[i] for i in keep]),
+            axis=self.axis[idx],
+            mass=torch.stack([mass[i] for i in keep], -1),
+            com=torch.stack([com[i] for i in keep], -2),
+            inertia=torch.stack([inertia[i] for i in keep], -3),
+            armature=self.armature[..., idx],
+            lower=self.lower[idx], upper=self.upper[idx],
+            velocity_limit=self.velocity_limit[idx], effort_limit=self.effort_limit[idx],
+            actuators=act,
+            tool_body=new_index[tool_body], tool_rot=tool_rot, tool_pos=tool_pos,
+        )
+
     # -- payload -----------------------------------------------------------------------------
     def with_payload(self, mass: float | torch.Tensor, offset=(0.0, 0.0, 0.0)) -> "RobotModel":
         """The model with a point mass (kg) at ``offset`` (m, tool frame) added to the tool body.
@@ -224,6 +287,16 @@ def _combine_inertia(m1, c1, i1, m2, c2, i2):
         return mass * (d @ d * np.eye(3) - np.outer(d, d))
 
     return m, c, i1 + shift(m1, c1 - c) + i2 + shift(m2, c2 - c)
+
+
+def _joint_pose(tree_rot, tree_pos, axis, joint_type, q):
+    """Pose (R, p) of a joint's child frame in its parent body for position q (scalar tensor)."""
+    if joint_type == "prismatic":
+        return tree_rot, tree_pos + tree_rot @ (axis * q)
+    K = torch.stack([torch.stack([0 * axis[0], -axis[2], axis[1]]), torch.stack([axis[2], 0 * axis[0], -axis[0]]),
+                     torch.stack([-axis[1], axis[0], 0 * axis[0]])])
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
+    return tree_rot @ (eye + torch.sin(q) * K + (1 - torch.cos(q)) * K @ K), tree_pos  # Rodrigues
 
 
 def _shift(mass: torch.Tensor, d: torch.Tensor) -> torch.Tensor:

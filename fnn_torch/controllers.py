@@ -1,0 +1,142 @@
+"""Controller interface and the reference controllers (fixed-gain PID, computed torque).
+
+The interface (SPEC §5) is functional, so rollouts are batched and differentiable::
+
+    state = ctrl.init_state(batch_shape, dtype=..., device=...)   # dict of tensors
+    u, state, info = ctrl(state, ref, meas)
+
+``ref = (q_d, qd_d, qdd_d)`` and ``meas = (q, qd)`` (measured), each (..., n); ``u`` (..., n) is a
+torque command (torque-mode plant) or a position command (servo-mode plant); ``info`` is a dict
+of diagnostics (gains, rule strengths), each (..., k). ``ctrl.dt`` is the control period (s) the
+controller integrates with; the rollout checks it against its own. Controllers see measurements
+and references, never the plant.
+
+Errors are ``e = q_d - q`` (rad) and ``ė = qd_d - qd`` (rad/s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import dynamics
+from .robot import RobotModel
+
+__all__ = ["Controller", "PID", "ComputedTorque", "integrate_error"]
+
+
+def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
+    g = torch.as_tensor(value, dtype=torch.float64) if not isinstance(value, torch.Tensor) else value
+    if g.dim() == 0:
+        if dof is None:
+            raise ValueError(f"{name} is a scalar; give dof= or one gain per joint")
+        g = g.expand(dof)
+    if g.dim() != 1 or (dof is not None and g.shape[0] != dof):
+        raise ValueError(f"{name} must be a number or a sequence of {dof} gains (one per joint), got shape {tuple(g.shape)}")
+    if not bool(torch.all(g.detach() >= 0)):
+        raise ValueError(f"{name} must be >= 0, got {g.tolist()}")
+    return g
+
+
+def integrate_error(integral, e, dt: float, limit: float, saturated_high=None, saturated_low=None):
+    """Anti-windup integral: ``∫e ← clamp(∫e + e dt, ±limit)``, frozen while the output is saturated
+    in the direction the error would push it (conditional integration)."""
+    step = e * dt
+    if saturated_high is not None:
+        frozen = (saturated_high & (e > 0)) | (saturated_low & (e < 0))
+        step = torch.where(frozen, torch.zeros_like(step), step)
+    new = integral + step
+    return torch.clamp(new, -limit, limit) if math.isfinite(limit) else new
+
+
+class Controller:
+    """Base class; subclasses set ``dof`` and ``dt`` and implement ``init_state`` and ``__call__``."""
+
+    dof: int
+    dt: float
+
+    def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
+        return {"integral": torch.zeros(*batch_shape, self.dof, dtype=dtype, device=device)}
+
+    def __call__(self, state, ref, meas):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def _check_dt(dt: float) -> float:
+    if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"control period dt must be a positive number of seconds, got {dt!r}")
+    return float(dt)
+
+
+class PID(Controller):
+    """Fixed-gain independent-joint PID with anti-windup.
+
+    ``u = u_ff + K_p e + K_i ∫e + K_d ė``, per joint; ``feedforward="position"`` adds
+    ``u_ff = q_d`` (a servo-mode plant takes a position command), ``"none"`` gives ``u_ff = 0``.
+    Gains are tensors of shape (n,) and may require grad (gain tuning, gradcheck).
+    """
+
+    FEEDFORWARD = ("none", "position")
+
+    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float = 2e-3, feedforward: str = "none",
+                 integral_limit: float = math.inf, output_limit: float | None = None):
+        self.kp = _as_gain(kp, dof, "kp")
+        self.dof = self.kp.shape[0]
+        self.ki = _as_gain(ki, self.dof, "ki")
+        self.kd = _as_gain(kd, self.dof, "kd")
+        self.dt = _check_dt(dt)
+        if feedforward not in self.FEEDFORWARD:
+            raise ValueError(f'unknown feedforward "{feedforward}"; choose one of {", ".join(self.FEEDFORWARD)}')
+        if not integral_limit > 0:
+            raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
+        if output_limit is not None and not output_limit > 0:
+            raise ValueError(f"output_limit must be > 0 or None, got {output_limit}")
+        self.feedforward, self.integral_limit, self.output_limit = feedforward, float(integral_limit), output_limit
+
+    def __call__(self, state, ref, meas):
+        (q_d, qd_d, _), (q, qd) = ref, meas
+        e, ed = q_d - q, qd_d - qd
+        kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (self.kp, self.ki, self.kd))
+        integral = state["integral"]
+        u = kp * e + ki * integral + kd * ed
+        if self.feedforward == "position":
+            u = u + q_d
+        high = low = None
+        if self.output_limit is not None:
+            high, low = u >= self.output_limit, u <= -self.output_limit
+            u = torch.clamp(u, -self.output_limit, self.output_limit)
+        state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit, high, low)}
+        return u, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kd": kd.expand_as(e)}
+
+
+class ComputedTorque(Controller):
+    """Computed-torque control on a nominal model (eq. 2-5): τ = M̂(q) f' + ĥ(q, q̇).
+
+    ``f' = q̈_d + k_v ė + k_p e + k_i ∫e`` (eq. 3); with an exact model each joint obeys the linear
+    closed loop of eq. 4-5, decoupled from the others. ``kv=None`` gives critical damping
+    ``k_v = 2 √k_p`` (eq. 5). Computed as one RNEA: ``τ = RNEA(q, q̇, f')``.
+    """
+
+    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, dt: float = 2e-3, integral_limit: float = math.inf):
+        if not isinstance(robot, RobotModel):
+            raise ValueError(f"robot must be the nominal RobotModel, got {type(robot).__name__}")
+        self.robot = robot
+        self.dof = robot.dof
+        self.kp = _as_gain(kp, self.dof, "kp")
+        self.ki = _as_gain(ki, self.dof, "ki")
+        self.kv = 2.0 * self.kp.sqrt() if kv is None else _as_gain(kv, self.dof, "kv")
+        self.dt = _check_dt(dt)
+        if not integral_limit > 0:
+            raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
+        self.integral_limit = float(integral_limit)
+
+    def __call__(self, state, ref, meas):
+        (q_d, qd_d, qdd_d), (q, qd) = ref, meas
+        e, ed = q_d - q, qd_d - qd
+        kp, ki, kv = (g.to(dtype=q.dtype, device=q.device) for g in (self.kp, self.ki, self.kv))
+        integral = state["integral"]
+        f = qdd_d + kv * ed + kp * e + ki * integral  # eq. 3
+        tau = dynamics.inverse_dynamics(self.robot, q, qd, f, check=False)  # M̂ f' + ĥ
+        state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit)}
+        return tau, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kv": kv.expand_as(e)}

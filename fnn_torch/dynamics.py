@@ -73,7 +73,9 @@ def _check(robot: RobotModel, **arrays: torch.Tensor) -> None:
 # Small spatial helpers
 # ---------------------------------------------------------------------------------------------
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.cross(*torch.broadcast_tensors(a, b))
+    if a.dim() != b.dim():  # linalg.cross broadcasts sizes but not the number of dimensions
+        a, b = torch.broadcast_tensors(a, b)
+    return torch.linalg.cross(a, b)
 
 
 def _rot_t(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -94,7 +96,13 @@ def _skew(x: torch.Tensor) -> torch.Tensor:
 
 
 class _Joints:
-    """Per-call constants of the joint models: Rodrigues factors and the motion subspaces S_i."""
+    """Constants of the joint models (built once per robot and cached on it).
+
+    Revolute joint: R_i(q) = R_tree (I + sin q K + (1 - cos q) K²) (Rodrigues, K = [a]×), so both
+    R_i and the 6x6 motion transform X_i(q) = [Rᵀ 0; -Rᵀ[p]× Rᵀ] are A0 + sin q A1 + (1 - cos q) A2
+    with constant coefficients. Prismatic joint: R_i = R_tree, p_i(q) = p_tree + R_tree a q, so X_i
+    is affine in q.
+    """
 
     def __init__(self, robot: RobotModel):
         self.n = robot.dof
@@ -102,13 +110,22 @@ class _Joints:
         self.prismatic = robot.is_prismatic
         K = _skew(robot.axis)  # (n, 3, 3)
         Rt = robot.tree_rot
-        # R_i(q) = R_tree (I + sin q K + (1 - cos q) K²) for a revolute joint (Rodrigues)
-        self.A0 = Rt.unbind(0)
-        self.A1 = (Rt @ K).unbind(0)
-        self.A2 = (Rt @ K @ K).unbind(0)
+        A = torch.stack([Rt, Rt @ K, Rt @ K @ K])  # (3, n, 3, 3)
+        self.A0, self.A1, self.A2 = (x.unbind(0) for x in A.unbind(0))
         self.p = robot.tree_pos.unbind(0)
-        self.Rta = (Rt @ robot.axis.unsqueeze(-1)).squeeze(-1).unbind(0)  # prismatic: p(q) = p_tree + R_tree a q
+        Rta = (Rt @ robot.axis.unsqueeze(-1)).squeeze(-1)  # (n, 3)
+        self.Rta = Rta.unbind(0)
         self.a = robot.axis.unbind(0)
+        z3 = torch.zeros(3, dtype=Rt.dtype, device=Rt.device)
+        self.S = [torch.cat([z3, a]) if pr else torch.cat([a, z3]) for a, pr in zip(self.a, self.prismatic)]  # S_i (6,)
+        # 6x6 coefficients: X = X0 + s X1 + (1 - c) X2 (revolute) or X = X0 + q X1 (prismatic)
+        Et = A.transpose(-1, -2)  # (3, n, 3, 3)
+        P = _skew(robot.tree_pos)
+        lower = -Et @ P
+        X = _blocks(Et, torch.zeros_like(Et), lower, Et)  # (3, n, 6, 6)
+        Xp1 = _blocks(torch.zeros_like(Rt), torch.zeros_like(Rt), -Rt.transpose(-1, -2) @ _skew(Rta), torch.zeros_like(Rt))
+        self.X0, self.X1, self.X2 = (x.unbind(0) for x in X.unbind(0))
+        self.Xp1 = Xp1.unbind(0)
 
     def pose(self, i: int, qi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(R_i, p_i) of body i in its parent for joint positions qi (...,)."""
@@ -117,9 +134,50 @@ class _Joints:
         s, c = torch.sin(qi)[..., None, None], torch.cos(qi)[..., None, None]
         return self.A0[i] + s * self.A1[i] + (1 - c) * self.A2[i], self.p[i].expand(*qi.shape, 3)
 
+    def motion_x(self, i: int, qi: torch.Tensor) -> torch.Tensor:
+        """6x6 motion transform parent → body i, (..., 6, 6)."""
+        if self.prismatic[i]:
+            return self.X0[i] + qi[..., None, None] * self.Xp1[i]
+        s, c = torch.sin(qi)[..., None, None], torch.cos(qi)[..., None, None]
+        return self.X0[i] + s * self.X1[i] + (1 - c) * self.X2[i]
+
+
+def _blocks(a, b, c, d):
+    """[[a, b], [c, d]] from 3x3 blocks (..., 6, 6)."""
+    return torch.cat([torch.cat([a, b], -1), torch.cat([c, d], -1)], -2)
+
+
+def _joints(robot: RobotModel) -> _Joints:
+    """The robot's cached :class:`_Joints` (the kinematic tree is not learnable)."""
+    cache = robot.__dict__.setdefault("_cache", {})
+    if "joints" not in cache:
+        cache["joints"] = _Joints(robot)
+    return cache["joints"]
+
+
+def _cached(robot: RobotModel, key: str, build):
+    """``build(robot)`` cached on the robot while its dynamic parameters are constants.
+
+    Parameters that require grad (learning, gradcheck) are recomputed every call so the graph
+    reaches them; in-place edits are caught by the tensors' version counters.
+    """
+    params = (robot.mass, robot.com, robot.inertia)
+    if torch.compiler.is_compiling() or any(p.requires_grad for p in params):
+        return build(robot)
+    stamp = tuple((p.data_ptr(), p._version) for p in params)
+    cache = robot.__dict__.setdefault("_cache", {})
+    hit = cache.get(key)
+    if hit is None or hit[0] != stamp:
+        hit = cache[key] = (stamp, build(robot))
+    return hit[1]
+
 
 def _body_inertia(robot: RobotModel):
     """Spatial inertia of each body at its frame origin: mass m, first moment h = m c, I_o (…, n, 3, 3)."""
+    return _cached(robot, "body_inertia", _build_body_inertia)
+
+
+def _build_body_inertia(robot: RobotModel):
     m, c, Ic = robot.mass, robot.com, robot.inertia
     h = m.unsqueeze(-1) * c
     eye = torch.eye(3, dtype=c.dtype, device=c.device)
@@ -136,7 +194,7 @@ def _base_acc(robot: RobotModel, like: torch.Tensor, gravity: bool):
 # RNEA (RBDA §5.3)
 # ---------------------------------------------------------------------------------------------
 def _rnea(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
-    J = _Joints(robot)
+    J = _joints(robot)
     m, h, Io = _body_inertia(robot)
     qs, qds, qdds = q.unbind(-1), qd.unbind(-1), qdd.unbind(-1)
     zero, g0 = _base_acc(robot, q, gravity)
@@ -213,7 +271,7 @@ def bias_torques(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, check:
 # CRBA (RBDA §6.2)
 # ---------------------------------------------------------------------------------------------
 def _crba(robot: RobotModel, q: torch.Tensor) -> torch.Tensor:
-    J = _Joints(robot)
+    J = _joints(robot)
     m, h, Io = _body_inertia(robot)
     qs = q.unbind(-1)
     poses = [J.pose(i, qs[i]) for i in range(J.n)]
@@ -264,14 +322,6 @@ def mass_matrix(robot: RobotModel, q: torch.Tensor, *, check: bool = True) -> to
 # ---------------------------------------------------------------------------------------------
 # ABA (RBDA §7.3)
 # ---------------------------------------------------------------------------------------------
-def _motion_x(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """6x6 motion transform parent → child: X = [Rᵀ 0; -Rᵀ [p]× Rᵀ] (..., 6, 6)."""
-    Et = R.transpose(-1, -2)
-    lower = -Et @ _skew(p)
-    top = torch.cat([Et, torch.zeros_like(Et)], -1)
-    return torch.cat([top, torch.cat([lower, Et], -1)], -2)
-
-
 def _spatial_inertia(m, h, Io) -> torch.Tensor:
     """6x6 spatial inertia [I_o [h]×; [h]×ᵀ m 1] (..., 6, 6)."""
     Hx = _skew(h)
@@ -296,20 +346,18 @@ def _crf(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 def _aba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
-    J = _Joints(robot)
-    m, h, Io = _body_inertia(robot)
+    J = _joints(robot)
+    I6 = _cached(robot, "spatial_inertia", lambda r: [_spatial_inertia(*x) for x in zip(*_build_body_inertia(r))])
     qs, qds, taus = q.unbind(-1), qd.unbind(-1), tau.unbind(-1)
-    zeros3 = torch.zeros(3, dtype=q.dtype, device=q.device)
-    S = [torch.cat([zeros3, a]) if pr else torch.cat([a, zeros3]) for a, pr in zip(J.a, J.prismatic)]
+    S = J.S
     X, v, c, IA, pA = ([None] * J.n for _ in range(5))
     for i in range(J.n):
-        R, p = J.pose(i, qs[i])
-        X[i] = _motion_x(R, p)
+        X[i] = J.motion_x(i, qs[i])
         vJ = S[i] * qds[i].unsqueeze(-1)
         lam = J.parents[i]
         v[i] = vJ if lam < 0 else (X[i] @ v[lam].unsqueeze(-1)).squeeze(-1) + vJ
         c[i] = _crm(v[i], vJ)  # c_i = v_i × S_i q̇_i
-        IA[i] = _spatial_inertia(m[i], h[i], Io[i])
+        IA[i] = I6[i]
         pA[i] = _crf(v[i], (IA[i] @ v[i].unsqueeze(-1)).squeeze(-1))  # p_i = v_i ×* I_i v_i
     U, D, u = ([None] * J.n for _ in range(3))
     for i in reversed(range(J.n)):
@@ -324,7 +372,7 @@ def _aba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
             Xt = X[i].transpose(-1, -2)
             IA[lam] = IA[lam] + Xt @ Ia @ X[i]
             pA[lam] = pA[lam] + (Xt @ pa.unsqueeze(-1)).squeeze(-1)
-    a0 = torch.cat([zeros3, -robot.gravity])
+    a0 = torch.cat([torch.zeros_like(robot.gravity), -robot.gravity])
     a, qdd = [None] * J.n, [None] * J.n
     for i in range(J.n):
         lam = J.parents[i]
@@ -386,7 +434,7 @@ def forward_kinematics(robot: RobotModel, q: torch.Tensor, *, check: bool = True
     """Pose of every body frame in the base frame: rotations (..., n, 3, 3) and origins (..., n, 3)."""
     if check:
         _check(robot, q=q)
-    J = _Joints(robot)
+    J = _joints(robot)
     qs = q.unbind(-1)
     Rw, pw = [None] * J.n, [None] * J.n
     for i in range(J.n):

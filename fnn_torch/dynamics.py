@@ -421,7 +421,7 @@ def coriolis_matrix(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, che
     if check:
         _check(robot, q=q, qd=qd)
     n = robot.dof
-    q, qd = torch.broadcast_tensors(q, qd)
+    q, qd = (x.contiguous() for x in torch.broadcast_tensors(q, qd))  # jvp needs q without stride-0 views
     eye = torch.eye(n, dtype=q.dtype, device=q.device)
     dM = [torch.func.jvp(lambda x: _crba(robot, x), (q,), (eye[k].expand_as(q),))[1] for k in range(n)]  # ∂M/∂q_k
     dM = torch.stack(dM, -1)  # (..., n, n, n): [i, j, k] = ∂M_ij/∂q_k

@@ -239,13 +239,13 @@ class RobotModel:
         mass = self.mass.expand(*batch, self.dof).clone()
         com = self.com.expand(*batch, self.dof, 3).clone()
         inertia = self.inertia.expand(*batch, self.dof, 3, 3).clone()
-        m_b, c_b = mass[..., b], com[..., b, :]
+        m_b, c_b = mass[..., b].clone(), com[..., b, :].clone()  # copies: the slots are overwritten below
         m_new = m_b + m_p
         c_new = (m_b[..., None] * c_b + m_p[..., None] * p) / torch.where(m_new > 0, m_new, 1.0)[..., None]
-        mass[..., b] = m_new
-        com[..., b, :] = c_new
         # parallel-axis theorem about the new COM; the payload is a point (no own inertia)
         inertia[..., b, :, :] = inertia[..., b, :, :] + _shift(m_b, c_b - c_new) + _shift(m_p, p - c_new)
+        mass[..., b] = m_new
+        com[..., b, :] = c_new
         return self.replace(mass=mass, com=com, inertia=inertia)
 
 

@@ -19,11 +19,12 @@ from __future__ import annotations
 import math
 
 import torch
+from torch import nn
 
 from . import dynamics
 from .robot import RobotModel
 
-__all__ = ["Controller", "PID", "ComputedTorque", "integrate_error"]
+__all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "integrate_error"]
 
 
 def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
@@ -95,19 +96,67 @@ class PID(Controller):
         self.feedforward, self.integral_limit, self.output_limit = feedforward, float(integral_limit), output_limit
 
     def __call__(self, state, ref, meas):
-        (q_d, qd_d, _), (q, qd) = ref, meas
-        e, ed = q_d - q, qd_d - qd
-        kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (self.kp, self.ki, self.kd))
-        integral = state["integral"]
-        u = kp * e + ki * integral + kd * ed
-        if self.feedforward == "position":
-            u = u + q_d
-        high = low = None
-        if self.output_limit is not None:
-            high, low = u >= self.output_limit, u <= -self.output_limit
-            u = torch.clamp(u, -self.output_limit, self.output_limit)
-        state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit, high, low)}
-        return u, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kd": kd.expand_as(e)}
+        return _pid_law(self, self.kp, self.ki, self.kd, state, ref, meas)
+
+
+def _pid_law(ctrl, kp, ki, kd, state, ref, meas):
+    """u = u_ff + K_p e + K_i ∫e + K_d ė with anti-windup, shared by PID and TunablePID."""
+    (q_d, qd_d, _), (q, qd) = ref, meas
+    e, ed = q_d - q, qd_d - qd
+    kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (kp, ki, kd))
+    integral = state["integral"]
+    u = kp * e + ki * integral + kd * ed
+    if ctrl.feedforward == "position":
+        u = u + q_d
+    high = low = None
+    if ctrl.output_limit is not None:
+        high, low = u >= ctrl.output_limit, u <= -ctrl.output_limit
+        u = torch.clamp(u, -ctrl.output_limit, ctrl.output_limit)
+    state = {"integral": integrate_error(integral, e, ctrl.dt, ctrl.integral_limit, high, low)}
+    return u, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kd": kd.expand_as(e)}
+
+
+class TunablePID(nn.Module):
+    """Fixed-gain independent-joint PID whose gains are learnable, ``k = w²`` (never negative).
+
+    The fair baseline of SPEC §5: tuned by the same optimizer, loss and budget as the FN-GS.
+    Same law and options as :class:`PID`; ``feedback(state, e, ė)`` gives the bare compensator
+    (no feed-forward) for use inside :class:`~fnn_torch.proposed.FNNController`.
+    """
+
+    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float = 2e-3, feedforward: str = "none",
+                 integral_limit: float = math.inf, output_limit: float | None = None):
+        super().__init__()
+        ref = PID(kp, ki, kd, dof=dof, dt=dt, feedforward=feedforward, integral_limit=integral_limit, output_limit=output_limit)
+        self.dof, self.dt, self.feedforward = ref.dof, ref.dt, ref.feedforward
+        self.integral_limit, self.output_limit = ref.integral_limit, ref.output_limit
+        self.gain_weight = nn.Parameter(torch.stack([ref.kp, ref.ki, ref.kd]).to(torch.float64).sqrt().clone())  # (3, n)
+
+    def model_args(self) -> dict:
+        return {"dof": self.dof, "dt": self.dt, "feedforward": self.feedforward, "integral_limit": self.integral_limit,
+                "output_limit": self.output_limit}
+
+    @property
+    def gains(self) -> torch.Tensor:
+        """(3, n): rows k_p, k_i, k_d = w²."""
+        return self.gain_weight * self.gain_weight
+
+    def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
+        return {"integral": torch.zeros(*batch_shape, self.dof, dtype=dtype, device=device)}
+
+    def forward(self, state, ref, meas):
+        kp, ki, kd = self.gains
+        return _pid_law(self, kp, ki, kd, state, ref, meas)
+
+    def compensate(self, state, e, ed):
+        """Feedback part only: K_p e + K_i ∫e + K_d ė (no feed-forward), as FN-GS's ``compensate``."""
+        zero = torch.zeros_like(e)
+        kp, ki, kd = self.gains
+        saved, self.feedforward = self.feedforward, "none"
+        try:
+            return _pid_law(self, kp, ki, kd, state, (e, ed, zero), (zero, zero))
+        finally:
+            self.feedforward = saved
 
 
 class ComputedTorque(Controller):
@@ -140,3 +189,51 @@ class ComputedTorque(Controller):
         tau = dynamics.inverse_dynamics(self.robot, q, qd, f, check=False)  # M̂ f' + ĥ
         state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit)}
         return tau, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kv": kv.expand_as(e)}
+
+
+class ModelReferencedGS(Controller):
+    """Model-referenced gain scheduling: independent-joint PID whose gains follow M̂_ii(q).
+
+    Torque mode: ``τ_i = M̂_ii(q) (k_p e_i + k_v ė_i + k_i ∫e_i) + ĝ_i(q)`` with ``k_v = 2 √k_p``,
+    so each joint, seen as an inertia M̂_ii(q), keeps the critically damped poles of eq. 5 as the
+    arm moves (the paper's "model-referenced gains scheduling"); coupling through the
+    off-diagonal M̂_ij is *not* compensated — that is what the decoupling of eq. 2 adds.
+    Servo mode: ``u_i = q_d,i + (M̂_ii(q) / M̂_ii(q_0)) (k_p e_i + k_v ė_i + k_i ∫e_i)``, the outer
+    gains scaled by the inertia relative to the configuration q_0 (default zeros).
+    """
+
+    MODES = ("torque", "servo")
+
+    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, mode: str = "torque", dt: float = 2e-3,
+                 gravity_compensation: bool = True, q_ref=None, integral_limit: float = math.inf):
+        if not isinstance(robot, RobotModel):
+            raise ValueError(f"robot must be the nominal RobotModel, got {type(robot).__name__}")
+        if mode not in self.MODES:
+            raise ValueError(f'unknown mode "{mode}"; choose one of {", ".join(self.MODES)}')
+        self.robot, self.mode, self.dof = robot, mode, robot.dof
+        self.kp = _as_gain(kp, self.dof, "kp")
+        self.ki = _as_gain(ki, self.dof, "ki")
+        self.kv = 2.0 * self.kp.sqrt() if kv is None else _as_gain(kv, self.dof, "kv")
+        self.dt = _check_dt(dt)
+        self.gravity_compensation = gravity_compensation
+        self.integral_limit = float(integral_limit)
+        q0 = torch.zeros(self.dof, dtype=robot.dtype, device=robot.device) if q_ref is None else torch.as_tensor(q_ref, dtype=robot.dtype, device=robot.device)
+        self.m_ref = dynamics.mass_matrix(robot, q0).diagonal(dim1=-2, dim2=-1)
+
+    def __call__(self, state, ref, meas):
+        (q_d, qd_d, _), (q, qd) = ref, meas
+        e, ed = q_d - q, qd_d - qd
+        kp, ki, kv = (g.to(dtype=q.dtype, device=q.device) for g in (self.kp, self.ki, self.kv))
+        integral = state["integral"]
+        m_ii = dynamics.mass_matrix(self.robot, q, check=False).diagonal(dim1=-2, dim2=-1)  # M̂_ii(q)
+        pid = kp * e + kv * ed + ki * integral
+        if self.mode == "torque":
+            scale = m_ii
+            u = scale * pid
+            if self.gravity_compensation:
+                u = u + dynamics.gravity_torques(self.robot, q, check=False)
+        else:
+            scale = m_ii / self.m_ref.to(q.dtype)
+            u = q_d + scale * pid
+        state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit)}
+        return u, state, {"Kp": scale * kp, "Ki": scale * ki, "Kv": scale * kv}

@@ -1,0 +1,107 @@
+"""Figures of the FN-GS (paper Fig. 4, 5): membership functions, control surface, gain maps.
+
+Each function returns a matplotlib ``Figure`` (for TensorBoard's ``add_figure``) and, given
+``path``, also writes it as PNG. The Agg backend is used, so no display is needed.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from .fuzzy import FNGS, SETS  # noqa: E402
+
+__all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "save_figure"]
+
+
+def save_figure(fig, path: str | Path | None) -> None:
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+
+
+def _grid(fngs: FNGS, joint: int, span: float, points: int):
+    sp, sv = (float(s) for s in fngs.scales[joint])
+    ep = torch.linspace(-span * sp, span * sp, points, dtype=torch.float64)
+    ev = torch.linspace(-span * sv, span * sv, points, dtype=torch.float64)
+    EP, EV = torch.meshgrid(ep, ev, indexing="ij")
+    return EP, EV
+
+
+def _joint_errors(fngs: FNGS, joint: int, EP, EV):
+    """Errors of shape (P, P, n) with the chosen joint varied and the others at zero."""
+    ep = torch.zeros(*EP.shape, fngs.dof, dtype=torch.float64)
+    ev = torch.zeros_like(ep)
+    ep[..., joint], ev[..., joint] = EP, EV
+    return ep, ev
+
+
+@torch.no_grad()
+def plot_membership_functions(fngs: FNGS, joint: int = 0, before: FNGS | None = None, span: float = 3.0,
+                              path: str | Path | None = None):
+    """A_i(e_p) and A_i(e_v) of one joint's network (dashed: ``before`` training)."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    x = torch.linspace(-span, span, 401, dtype=torch.float64)
+    for model, style in ((before, "--"), (fngs, "-")):
+        if model is None:
+            continue
+        sp, sv = (float(s) for s in model.scales[joint])
+        errors = torch.zeros(x.shape[0], model.dof, dtype=torch.float64)
+        ep, ev = errors.clone(), errors.clone()
+        ep[:, joint], ev[:, joint] = x * sp, x * sv
+        A = model.memberships(ep, ev)[:, joint]  # (P, 2, 3)
+        for k, (ax, name, scale) in enumerate(zip(axes, ("e_p [rad]", "e_v [rad/s]"), (sp, sv))):
+            for s, label in enumerate(SETS):
+                ax.plot((x * scale).numpy(), A[:, k, s].numpy(), style, color=f"C{s}",
+                        label=f"{label}{' (before)' if model is before else ''}")
+            ax.set_xlabel(name)
+    axes[0].set_ylabel("membership")
+    axes[1].legend(fontsize=7)
+    fig.suptitle(f"FN-GS membership functions, joint {joint}")
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_control_surface(fngs: FNGS, joint: int = 0, span: float = 3.0, points: int = 41, path: str | Path | None = None):
+    """u_FN(e_p, e_v) of one joint with zero integral state (the control surface)."""
+    EP, EV = _grid(fngs, joint, span, points)
+    ep, ev = _joint_errors(fngs, joint, EP, EV)
+    model = copy.deepcopy(fngs)
+    u, _, _ = model.compensate(model.init_state(EP.shape), ep, ev)
+    fig = plt.figure(figsize=(5.5, 4.2))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_surface(EP.numpy(), EV.numpy(), u[..., joint].numpy(), cmap="viridis")
+    ax.set_xlabel("e_p [rad]")
+    ax.set_ylabel("e_v [rad/s]")
+    ax.set_zlabel("u_FN")
+    ax.set_title(f"FN-GS control surface, joint {joint}")
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_gain_maps(fngs: FNGS, joint: int = 0, span: float = 3.0, points: int = 81, path: str | Path | None = None):
+    """Scheduled gains K_p, K_i, K_v (eq. 30) over the (e_p, e_v) plane (paper Fig. 5)."""
+    EP, EV = _grid(fngs, joint, span, points)
+    ep, ev = _joint_errors(fngs, joint, EP, EV)
+    Kp, Ki, Kv, _ = fngs.scheduled_gains(ep, ev)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, K, name in zip(axes, (Kp, Ki, Kv), ("K_p", "K_i", "K_v")):
+        im = ax.pcolormesh(EP.numpy(), EV.numpy(), K[..., joint].numpy(), shading="auto", cmap="magma")
+        fig.colorbar(im, ax=ax)
+        ax.set_title(f"{name}(e_p, e_v)")
+        ax.set_xlabel("e_p [rad]")
+    axes[0].set_ylabel("e_v [rad/s]")
+    fig.suptitle(f"FN-GS scheduled gains, joint {joint}")
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig

@@ -1,0 +1,183 @@
+"""FN-GS: the fuzzy-neural gain-scheduling error compensator (eq. 18-30, Table 1, Fig. 4-5).
+
+One fuzzy neural network per joint, four layers (Fig. 4):
+
+* A — inputs: position error ``e_p = q_d - q`` and velocity error ``e_v = q̇_d - q̇``, divided by
+  the scales ``s_p`` (rad) and ``s_v`` (rad/s) before the membership functions.
+* B — three membership functions per input, negative big / small / positive big
+  (``NB, S, PB``), Gaussian by default, ``A(x) = exp(-½ ((x - c)/σ)²)`` with learnable centres
+  ``c`` and widths ``σ = w² + σ_min`` (kept positive by construction).
+* C — nine rules ``R_i: IF e_p is A_i1 AND e_v is A_i2``; product firing
+  ``μ_i = A_i1(e_p) A_i2(e_v)`` (eq. 18), normalised ``μ̄_i = μ_i / Σ_k μ_k`` (eq. 19).
+* D — consequents ``f_i = k_iI ∫e_p dt + k_ip e_p + k_iv e_v`` (eq. 22, 24, 27; the paper's
+  factor 2 on k_ip in eq. 27 is absorbed into the learnable gain), gains ``k = w²`` so they are
+  never negative (eq. 29), terms masked per rule by Table 1: both errors small → PID, exactly one
+  big → PD, both big → P. Output ``u_FN = Σ_i μ̄_i f_i`` (eq. 26).
+
+The equivalent scheduled gains of eq. 30, ``K_p(t) = Σ μ̄_i k_ip``, ``K_i(t) = Σ μ̄_i k_iI``,
+``K_v(t) = Σ μ̄_i k_iv``, are reported in ``info`` with the nine normalised strengths, and
+``u_FN = K_p e_p + K_i ∫e_p + K_v e_v`` exactly. The integral has anti-windup (clamp and, with
+``output_limit``, conditional integration).
+
+Rule index ``i = 3 i1 + i2`` with ``i1`` the e_p set and ``i2`` the e_v set, each ordered
+(NB, S, PB).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .controllers import integrate_error
+
+__all__ = ["FNGS", "MEMBERSHIP_FUNCTIONS", "TABLE1_RULES", "rule_masks"]
+
+SETS = ("NB", "S", "PB")
+
+
+def gaussian(x, c, width):
+    """exp(-½ ((x - c)/σ)²)."""
+    return torch.exp(-0.5 * ((x - c) / width) ** 2)
+
+
+def generalized_bell(x, c, width, slope: float = 2.0):
+    """1 / (1 + |(x - c)/a|^(2b)), a = width, b = slope."""
+    return 1.0 / (1.0 + (((x - c) / width) ** 2) ** slope)
+
+
+def triangular(x, c, width):
+    """max(0, 1 - |x - c| / width) (half-base = width); a small floor keeps Σμ > 0 far out."""
+    return torch.clamp(1.0 - (x - c).abs() / width, min=0.0) + 1e-6
+
+
+MEMBERSHIP_FUNCTIONS = {"gaussian": gaussian, "bell": generalized_bell, "triangular": triangular}
+
+# Table 1: rows e_p ∈ (NB, S, PB), columns e_v ∈ (NB, S, PB) -> which terms a rule has
+TABLE1_RULES = (
+    ("P", "PD", "P"),
+    ("PD", "PID", "PD"),
+    ("P", "PD", "P"),
+)
+
+
+def rule_masks(table=TABLE1_RULES) -> torch.Tensor:
+    """(3, 9) float masks of the P, I and D terms per rule (rows: P, I, D)."""
+    rules = [table[i1][i2] for i1 in range(3) for i2 in range(3)]
+    return torch.tensor([[float(t in r) for r in rules] for t in "PID"], dtype=torch.float64)
+
+
+class FNGS(nn.Module):
+    """Per-joint fuzzy-neural gain scheduler; controller interface of SPEC §5 (state = integral).
+
+    Parameters
+    ----------
+    dof: number of joints (one network each).
+    error_scale, rate_scale: s_p (rad) and s_v (rad/s), per joint or scalar; the membership
+        functions see e_p / s_p and e_v / s_v, so centres ±1 mean "big" at one scale.
+    kp, ki, kv: initial gains k = w², scalar, per joint (n,) or per rule (n, 9).
+    membership: "gaussian" (paper), "bell" or "triangular".
+    use_table1: apply the Table 1 masks (False gives every rule a full PID).
+    dt: control period (s), for the integral.
+    """
+
+    def __init__(self, dof: int, *, error_scale=0.01, rate_scale=0.1, kp=1.0, ki=0.0, kv=0.0, centers=(-1.0, 0.0, 1.0),
+                 width: float = 0.5, membership: str = "gaussian", use_table1: bool = True, dt: float = 2e-3,
+                 integral_limit: float = math.inf, output_limit: float | None = None, min_width: float = 1e-3):
+        super().__init__()
+        if not (isinstance(dof, int) and dof >= 1):
+            raise ValueError(f"dof must be a positive integer, got {dof!r}")
+        if membership not in MEMBERSHIP_FUNCTIONS:
+            raise ValueError(f'unknown membership function "{membership}"; choose one of {", ".join(MEMBERSHIP_FUNCTIONS)}')
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"control period dt must be a positive number of seconds, got {dt!r}")
+        if not width > 0:
+            raise ValueError(f"membership width must be > 0, got {width}")
+        if not integral_limit > 0:
+            raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
+        self.dof, self.dt, self.membership, self.use_table1 = dof, float(dt), membership, bool(use_table1)
+        self.integral_limit, self.output_limit, self.min_width = float(integral_limit), output_limit, float(min_width)
+        c = torch.as_tensor(centers, dtype=torch.float64)
+        if c.shape != (3,):
+            raise ValueError(f"centers must be three values (NB, S, PB), got shape {tuple(c.shape)}")
+        self.centers = nn.Parameter(c.expand(dof, 2, 3).clone())  # (n, input, set)
+        self.width_weight = nn.Parameter(torch.full((dof, 2, 3), math.sqrt(max(width - min_width, 1e-12)), dtype=torch.float64))
+        self.gain_weight = nn.Parameter(torch.stack([self._gain(g, dof, name).sqrt() for g, name in ((kp, "kp"), (ki, "ki"), (kv, "kv"))], 1))  # (n, 3, 9): w, k = w²
+        self.register_buffer("scales", torch.stack([self._positive(error_scale, dof, "error_scale"),
+                                                    self._positive(rate_scale, dof, "rate_scale")], -1))  # (n, 2)
+        self.register_buffer("masks", rule_masks() if use_table1 else torch.ones(3, 9, dtype=torch.float64))
+
+    @staticmethod
+    def _positive(value, dof, name) -> torch.Tensor:
+        v = torch.as_tensor(value, dtype=torch.float64)
+        v = v.expand(dof).clone() if v.dim() == 0 else v
+        if v.shape != (dof,) or not bool(torch.all(v > 0)):
+            raise ValueError(f"{name} must be > 0, a number or {dof} values, got {v.tolist()}")
+        return v
+
+    @staticmethod
+    def _gain(value, dof, name) -> torch.Tensor:
+        g = torch.as_tensor(value, dtype=torch.float64)
+        if g.dim() == 0:
+            g = g.expand(dof, 9)
+        elif g.shape == (dof,):
+            g = g[:, None].expand(dof, 9)
+        elif g.shape != (dof, 9):
+            raise ValueError(f"{name} must be a number, {dof} values or a ({dof}, 9) array of per-rule gains, got shape {tuple(g.shape)}")
+        if not bool(torch.all(g >= 0)):
+            raise ValueError(f"{name} must be >= 0, got {g.tolist()}")
+        return g.clone()
+
+    def model_args(self) -> dict:
+        return {"dof": self.dof, "membership": self.membership, "use_table1": self.use_table1, "dt": self.dt,
+                "integral_limit": self.integral_limit, "output_limit": self.output_limit, "min_width": self.min_width}
+
+    # -- the network ---------------------------------------------------------------------------
+    @property
+    def widths(self) -> torch.Tensor:
+        """σ = w² + σ_min (n, 2, 3), positive for any weights."""
+        return self.width_weight * self.width_weight + self.min_width
+
+    @property
+    def rule_gains(self) -> torch.Tensor:
+        """k = w² masked by Table 1, (n, 3, 9): rows k_p, k_I, k_v of every rule (eq. 29)."""
+        return self.gain_weight * self.gain_weight * self.masks
+
+    def memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
+        """Layer B: A(x) for both inputs and the three sets, (..., n, 2, 3)."""
+        dtype = e_p.dtype
+        x = torch.stack([e_p, e_v], -1) / self.scales.to(dtype)  # (..., n, 2), scaled errors
+        return MEMBERSHIP_FUNCTIONS[self.membership](x.unsqueeze(-1), self.centers.to(dtype), self.widths.to(dtype))
+
+    def strengths(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
+        """Layer C: normalised rule strengths μ̄ (..., n, 9), eq. 18-19."""
+        A = self.memberships(e_p, e_v)
+        mu = (A[..., 0, :, None] * A[..., 1, None, :]).flatten(-2)  # μ_i = A_i1(e_p) A_i2(e_v), i = 3 i1 + i2
+        return mu / mu.sum(-1, keepdim=True).clamp_min(torch.finfo(mu.dtype).tiny)
+
+    def scheduled_gains(self, e_p: torch.Tensor, e_v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(K_p, K_i, K_v, μ̄): eq. 30's equivalent gains, each (..., n), and the strengths (..., n, 9)."""
+        mu_bar = self.strengths(e_p, e_v)
+        K = (mu_bar.unsqueeze(-2) * self.rule_gains.to(e_p.dtype)).sum(-1)  # (..., n, 3)
+        return K[..., 0], K[..., 1], K[..., 2], mu_bar
+
+    # -- controller interface ---------------------------------------------------------------------
+    def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
+        return {"integral": torch.zeros(*batch_shape, self.dof, dtype=dtype, device=device)}
+
+    def compensate(self, state, e_p: torch.Tensor, e_v: torch.Tensor):
+        """Layer D: u_FN (..., n), the new state and info, from the errors directly."""
+        integral = state["integral"]
+        Kp, Ki, Kv, mu_bar = self.scheduled_gains(e_p, e_v)
+        u = Kp * e_p + Ki * integral + Kv * e_v  # = Σ μ̄_i f_i, eq. 26
+        high = low = None
+        if self.output_limit is not None:
+            high, low = u >= self.output_limit, u <= -self.output_limit
+            u = torch.clamp(u, -self.output_limit, self.output_limit)
+        state = {"integral": integrate_error(integral, e_p, self.dt, self.integral_limit, high, low)}
+        return u, state, {"Kp": Kp, "Ki": Ki, "Kv": Kv, "strengths": mu_bar.flatten(-2)}
+
+    def forward(self, state, ref, meas):
+        (q_d, qd_d, _), (q, qd) = ref, meas
+        return self.compensate(state, q_d - q, qd_d - qd)

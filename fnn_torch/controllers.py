@@ -24,7 +24,7 @@ from torch import nn
 from . import dynamics
 from .robot import RobotModel
 
-__all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "integrate_error"]
+__all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "TorqueToServo", "integrate_error"]
 
 
 def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
@@ -237,3 +237,29 @@ class ModelReferencedGS(Controller):
             u = q_d + scale * pid
         state = {"integral": integrate_error(integral, e, self.dt, self.integral_limit)}
         return u, state, {"Kp": scale * kp, "Ki": scale * ki, "Kv": scale * kv}
+
+
+class TorqueToServo:
+    """Drive a servo-mode plant with a torque-level law through the nominal servo inverse.
+
+    The servo loop gives ``τ = K_τ K_a (K_p (u - q) - K_v q̇)`` (eq. 9, unsaturated), so the position
+    command that asks for torque τ* is ``u = q + (τ*/(K_τ K_a) + K_v q̇) / K_p``. This lets computed
+    torque and model-referenced GS run on the paper's servo plant with the controller's own
+    (nominal) servo constants.
+    """
+
+    def __init__(self, torque_controller, servo, motor_constant):
+        self.inner = torque_controller
+        self.servo = servo
+        self.motor_constant = torch.as_tensor(motor_constant)
+        self.dof, self.dt = torque_controller.dof, torque_controller.dt
+
+    def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu"):
+        return self.inner.init_state(batch_shape, dtype=dtype, device=device)
+
+    def __call__(self, state, ref, meas):
+        tau, state, info = self.inner(state, ref, meas)
+        q, qd = meas
+        k_tau = self.motor_constant.to(dtype=q.dtype, device=q.device)
+        u = q + (tau / (k_tau * self.servo.ka) + self.servo.kv * qd) / self.servo.kp
+        return u, state, dict(info, tau_cmd=tau)

@@ -17,7 +17,7 @@ import torch  # noqa: E402
 
 from .fuzzy import FNGS, SETS  # noqa: E402
 
-__all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "save_figure"]
+__all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "plot_trajectory", "save_figure"]
 
 
 def save_figure(fig, path: str | Path | None) -> None:
@@ -102,6 +102,28 @@ def plot_gain_maps(fngs: FNGS, joint: int = 0, span: float = 3.0, points: int = 
         ax.set_xlabel("e_p [rad]")
     axes[0].set_ylabel("e_v [rad/s]")
     fig.suptitle(f"FN-GS scheduled gains, joint {joint}")
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_trajectory(traj, element: int = 0, path: str | Path | None = None, title: str = ""):
+    """Reference and response (top) and error (bottom) per joint of one batch element."""
+    n = traj.q.shape[-1]
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 5), squeeze=False, sharex=True)
+    t = traj.t.cpu().numpy()
+    for j in range(n):
+        axes[0, j].plot(t, traj.q_ref[:, element, j].cpu().numpy(), "k--", lw=1, label="reference")
+        axes[0, j].plot(t, traj.q[:, element, j].cpu().numpy(), lw=1.2, label="response")
+        axes[0, j].set_title(f"joint {j}")
+        axes[1, j].plot(t, traj.error[:, element, j].cpu().numpy(), lw=1)
+        axes[1, j].set_xlabel("t [s]")
+    axes[0, 0].set_ylabel("q [rad]")
+    axes[1, 0].set_ylabel("e [rad]")
+    axes[0, 0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     save_figure(fig, path)
     return fig

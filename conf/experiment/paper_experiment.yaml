@@ -1,0 +1,14 @@
+# @package _global_
+# The paper's experiment: joint 1 of the 6-axis arm driven alone (others locked), 30 deg 1 Hz sine.
+defaults:
+  - override /robot: puma560
+  - override /scenario: experiment_sine
+experiment_name: paper_experiment
+robot:
+  active: [joint1]      # drive joint 1 only
+  locked_at: 0.0        # rad, the other joints' position
+task:
+  reference: {kind: random_smooth, amplitude: 0.5, bandwidth: 1.5, n_components: 4}  # rad, Hz
+  randomization: {payload: [0.0, 1.0], friction_scale: [0.5, 2.0], inertia_scale: [0.9, 1.1]}
+controller:
+  fngs: {error_scale: 0.02, rate_scale: 0.2}

@@ -1,0 +1,7 @@
+# Case 3 (Fig. 8): 0.5 rad step, start-up vs PID and model-referenced GS.
+name: case3_step
+reference: {kind: step, amplitude: 0.5, start: 0.1, smoothing: 0.0}  # rad, s, s
+horizon: 3.0            # s
+payload: 0.0            # kg
+step: true              # overshoot, rise and settling time, steady-state error
+coupling: false         # coupling index

@@ -1,0 +1,7 @@
+# Experiment (Fig. 12): as experiment_sine with a 1 kg weight at the tip.
+name: experiment_payload
+reference: {kind: sine, amplitude: 0.5235988, omega: 6.2831853}  # rad, rad/s
+horizon: 5.0            # s
+payload: 1.0            # kg at the tool
+step: false             # step metrics
+coupling: false         # coupling index

@@ -1,0 +1,7 @@
+# Experiment (Fig. 10, 11): 30 deg, 1 Hz sine on the driven joint, T_s = 2 ms.
+name: experiment_sine
+reference: {kind: sine, amplitude: 0.5235988, omega: 6.2831853}  # rad, rad/s
+horizon: 5.0            # s
+payload: 0.0            # kg
+step: false             # step metrics
+coupling: false         # coupling index

@@ -1,0 +1,28 @@
+# python train.py: offline training of the proposed controller and the tuned PID baseline.
+defaults:
+  - robot: two_link
+  - plant: paper_table2
+  - controller: fnn
+  - task: default
+  - trainer: default
+  - scenario: case1_sine
+  - controller@baselines.pid: pid      # the PID baseline (tuned), CTC and MRGS for the comparison
+  - controller@baselines.ctc: ctc
+  - controller@baselines.mrgs: mrgs
+  - experiment: paper_simulation
+  - _self_
+
+seed: 0                 # master seed (references, randomization, initial weights)
+device: cpu             # torch device: cpu or cuda
+dtype: float64          # float32 or float64
+resume: false           # continue the run dir (give it: hydra.run.dir=<run>) from checkpoints/last.pt
+experiment_name: paper_simulation  # set by the experiment file; names the run dir
+
+hydra:
+  run:
+    dir: outputs/train/${robot.name}-${experiment_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/train/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}-${robot.name}-seed${seed}
+  job:
+    chdir: false

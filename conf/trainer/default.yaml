@@ -1,0 +1,27 @@
+ffnn:
+  iterations: 5000      # stage 1 Adam steps (paper: N = 5000)
+  lr: 0.01              # Adam learning rate
+  batch_size: 256       # samples per step
+fngs:
+  epochs: 50            # stage 2 epochs (paper: N = 50), one batched rollout each
+  lr: 0.05              # Adam learning rate on the FN-GS weights
+pid:
+  epochs: 50            # PID baseline: same budget as the FN-GS
+  lr: 0.05              # same optimizer settings
+clip: 1.0               # gradient-norm clip
+effort_weight: 0.0      # weight of mean u_fb^2 in the loss
+dt: 0.002               # s, integration step of training rollouts (evaluation uses 0.001)
+control_dt: 0.002       # s, control period (ZOH)
+integrator: semi_implicit  # training integrator: semi_implicit, rk4 or euler
+truncate_every: null    # control steps between detaches (truncated BPTT), null = full BPTT
+checkpoint_every: 100   # control steps per gradient-checkpointing segment, null = store everything
+save_every: 5           # epochs between last.pt writes
+val_every: 10           # epochs between validation rollouts (val/rmse_j*)
+histograms_every: 10    # epochs between TensorBoard histograms
+figures_every: 25       # epochs between TensorBoard figures
+val_horizon: 2.0        # s, horizon of validation rollouts (scenario reference)
+eval_horizon: 10.0      # s, horizon of the final evaluation table
+eval_dt: 0.001          # s, integration step of the final evaluation
+eval_integrator: rk4    # integrator of the final evaluation
+stop_after: null        # testing aid: stop (as if killed) after this many stage-2 epochs in total
+progress: true          # tqdm progress bars

@@ -42,9 +42,11 @@ class ServoLoop:
         """(k_p, k_v) of eq. 9 in N m/rad and N m s/rad for motor constants K_τ (N m/V)."""
         return motor_constant * self.ka * self.kp, motor_constant * self.ka * self.kv
 
-    def voltage(self, u: torch.Tensor, q: torch.Tensor, qd: torch.Tensor, dz: float = 0.0) -> torch.Tensor:
+    def voltage(self, u: torch.Tensor, q: torch.Tensor, qd: torch.Tensor, dz: float = 0.0, limit=None) -> torch.Tensor:
+        """V = sat(K_a (K_p dz(u - q) - K_v q̇), ±limit); ``limit`` (per joint) defaults to V_c."""
         err = deadzone(u - q, dz) if dz > 0 else u - q
-        return torch.clamp(self.ka * (self.kp * err - self.kv * qd), -self.voltage_limit, self.voltage_limit)
+        lim = self.voltage_limit if limit is None else limit
+        return torch.clamp(self.ka * (self.kp * err - self.kv * qd), -lim, lim)
 
 
 def deadzone(x: torch.Tensor, width: float) -> torch.Tensor:

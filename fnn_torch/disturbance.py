@@ -45,8 +45,9 @@ def band_limited_noise(t, batch, dof, std=1.0, cutoff=5.0, seed=0):
     dt = float(t[1] - t[0]) if K > 1 else 1.0
     alpha = 1.0 - math.exp(-2 * math.pi * cutoff * dt)
     out = torch.empty_like(white)
-    x = white[0] * math.sqrt(alpha / (2 - alpha))  # stationary start
-    for k in range(K):
+    x = white[0] * math.sqrt(alpha / (2 - alpha))  # a draw from the stationary distribution
+    out[0] = x
+    for k in range(1, K):
         x = x + alpha * (white[k] - x)
         out[k] = x
     out = out / math.sqrt(alpha / (2 - alpha))  # unit stationary variance of the AR(1) filter

@@ -91,7 +91,8 @@ class Plant:
     def actuator_torque(self, u: torch.Tensor, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """τ produced by the actuators for controller output u (torque or position command)."""
         if self.mode == "servo":
-            tau = self.robot.actuators.motor_constant * self.servo.voltage(u, q, qd, self.deadzone)
+            v_max = torch.clamp(self.robot.actuators.voltage_limit, max=self.servo.voltage_limit)  # YAML and loop limits
+            tau = self.robot.actuators.motor_constant * self.servo.voltage(u, q, qd, self.deadzone, v_max)
         else:
             tau = deadzone(u, self.deadzone) if self.deadzone > 0 else u
         lim = self.torque_limit

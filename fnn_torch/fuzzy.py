@@ -38,20 +38,23 @@ SETS = ("NB", "S", "PB")
 
 
 def gaussian(x, c, width):
-    """exp(-½ ((x - c)/σ)²)."""
-    return torch.exp(-0.5 * ((x - c) / width) ** 2)
+    """log A(x) of exp(-½ ((x - c)/σ)²)."""
+    return -0.5 * ((x - c) / width) ** 2
 
 
 def generalized_bell(x, c, width, slope: float = 2.0):
-    """1 / (1 + |(x - c)/a|^(2b)), a = width, b = slope."""
-    return 1.0 / (1.0 + (((x - c) / width) ** 2) ** slope)
+    """log A(x) of 1 / (1 + |(x - c)/a|^(2b)), a = width, b = slope."""
+    return -torch.log1p((((x - c) / width) ** 2) ** slope)
 
 
 def triangular(x, c, width):
-    """max(0, 1 - |x - c| / width) (half-base = width); a small floor keeps Σμ > 0 far out."""
-    return torch.clamp(1.0 - (x - c).abs() / width, min=0.0) + 1e-6
+    """log A(x) of max(0, 1 - |x - c| / width) + 1e-6 (half-base = width; the floor keeps Σμ > 0 far out)."""
+    return torch.log(torch.clamp(1.0 - (x - c).abs() / width, min=0.0) + 1e-6)
 
 
+# Families return log-memberships: the normalised strengths are then a softmax, which never
+# underflows (a product of two Gaussians is below the smallest double once the errors are a few
+# dozen widths out, and 0/0 would follow).
 MEMBERSHIP_FUNCTIONS = {"gaussian": gaussian, "bell": generalized_bell, "triangular": triangular}
 
 # Table 1: rows e_p ∈ (NB, S, PB), columns e_v ∈ (NB, S, PB) -> which terms a rule has
@@ -92,8 +95,12 @@ class FNGS(nn.Module):
             raise ValueError(f'unknown membership function "{membership}"; choose one of {", ".join(MEMBERSHIP_FUNCTIONS)}')
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"control period dt must be a positive number of seconds, got {dt!r}")
-        if not width > 0:
-            raise ValueError(f"membership width must be > 0, got {width}")
+        if not min_width > 0:
+            raise ValueError(f"min_width must be > 0, got {min_width}")
+        if not width > min_width:
+            raise ValueError(f"membership width must be > min_width = {min_width}, got {width}")
+        if output_limit is not None and not output_limit > 0:
+            raise ValueError(f"output_limit must be > 0 or None, got {output_limit}")
         if not integral_limit > 0:
             raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
         self.dof, self.dt, self.membership, self.use_table1 = dof, float(dt), membership, bool(use_table1)
@@ -102,7 +109,7 @@ class FNGS(nn.Module):
         if c.shape != (3,):
             raise ValueError(f"centers must be three values (NB, S, PB), got shape {tuple(c.shape)}")
         self.centers = nn.Parameter(c.expand(dof, 2, 3).clone())  # (n, input, set)
-        self.width_weight = nn.Parameter(torch.full((dof, 2, 3), math.sqrt(max(width - min_width, 1e-12)), dtype=torch.float64))
+        self.width_weight = nn.Parameter(torch.full((dof, 2, 3), math.sqrt(width - min_width), dtype=torch.float64))
         self.gain_weight = nn.Parameter(torch.stack([self._gain(g, dof, name).sqrt() for g, name in ((kp, "kp"), (ki, "ki"), (kv, "kv"))], 1))  # (n, 3, 9): w, k = w²
         self.register_buffer("scales", torch.stack([self._positive(error_scale, dof, "error_scale"),
                                                     self._positive(rate_scale, dof, "rate_scale")], -1))  # (n, 2)
@@ -144,17 +151,25 @@ class FNGS(nn.Module):
         """k = w² masked by Table 1, (n, 3, 9): rows k_p, k_I, k_v of every rule (eq. 29)."""
         return self.gain_weight * self.gain_weight * self.masks
 
-    def memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
-        """Layer B: A(x) for both inputs and the three sets, (..., n, 2, 3)."""
+    def log_memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
+        """Layer B in log form: log A(x) for both inputs and the three sets, (..., n, 2, 3)."""
         dtype = e_p.dtype
         x = torch.stack([e_p, e_v], -1) / self.scales.to(dtype)  # (..., n, 2), scaled errors
         return MEMBERSHIP_FUNCTIONS[self.membership](x.unsqueeze(-1), self.centers.to(dtype), self.widths.to(dtype))
 
+    def memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
+        """Layer B: A(x) for both inputs and the three sets, (..., n, 2, 3)."""
+        return self.log_memberships(e_p, e_v).exp()
+
     def strengths(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
-        """Layer C: normalised rule strengths μ̄ (..., n, 9), eq. 18-19."""
-        A = self.memberships(e_p, e_v)
-        mu = (A[..., 0, :, None] * A[..., 1, None, :]).flatten(-2)  # μ_i = A_i1(e_p) A_i2(e_v), i = 3 i1 + i2
-        return mu / mu.sum(-1, keepdim=True).clamp_min(torch.finfo(mu.dtype).tiny)
+        """Layer C: normalised rule strengths μ̄ (..., n, 9), eq. 18-19.
+
+        μ_i = A_i1(e_p) A_i2(e_v) (i = 3 i1 + i2) and μ̄_i = μ_i / Σ_k μ_k, evaluated as a softmax of
+        log μ_i = log A_i1 + log A_i2 — the same numbers, without underflow for large errors.
+        """
+        logA = self.log_memberships(e_p, e_v)
+        log_mu = (logA[..., 0, :, None] + logA[..., 1, None, :]).flatten(-2)
+        return torch.softmax(log_mu, -1)
 
     def scheduled_gains(self, e_p: torch.Tensor, e_v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(K_p, K_i, K_v, μ̄): eq. 30's equivalent gains, each (..., n), and the strengths (..., n, 9)."""

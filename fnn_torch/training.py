@@ -111,6 +111,10 @@ class ClosedLoopTrainer:
         loss = closed_loop_loss(traj, self.effort_weight)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        grads = [p.grad for p in self.parameters if p.grad is not None]
+        if not torch.isfinite(loss) or not all(bool(torch.isfinite(g).all()) for g in grads):
+            raise FloatingPointError(f"non-finite loss or gradient at epoch {epoch} (loss = {float(loss)}); "
+                                     "lower the learning rate or the initial gains")
         grad_norm = torch.nn.utils.clip_grad_norm_(self.parameters, self.clip) if self.clip else torch.tensor(0.0)
         self.optimizer.step()
         rmse = traj.error.detach().pow(2).mean((0, 1)).sqrt()

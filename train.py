@@ -29,7 +29,7 @@ from tqdm import tqdm
 from fnn_torch import figures
 from fnn_torch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from fnn_torch.config import (build_baseline, build_ffnn, build_fngs, build_fnn_controller, build_pid, build_plant,
-                              build_randomization, build_robot, build_scenario, dtype_of, validate)
+                              build_randomization, build_robot, build_scenario, dtype_of, pid_feedback, validate)
 from fnn_torch.evaluation import Scenario, evaluate_scenario, format_table, scenario_reference
 from fnn_torch.plant import randomize_plant
 from fnn_torch.reference import make_reference, time_grid
@@ -227,14 +227,6 @@ def build_main(ctrl_cfg, baselines, ffnn, nominal, plant, control_dt):
         pid = build_pid(ctrl_cfg, nominal, mode, control_dt)
         return pid, pid
     return build_baseline(name, ctrl_cfg, nominal, plant, control_dt), None
-
-
-def pid_feedback(pid, nominal, mode, control_dt):
-    """The tuned PID's gains as a bare feedback compensator (no position feed-forward)."""
-    fb = build_pid({"gains": {mode: {"kp": 1.0, "ki": 1.0, "kd": 1.0}}, "integral_limit": pid.integral_limit}, nominal, mode,
-                   control_dt, feedback_only=True)
-    fb.load_state_dict(pid.state_dict())
-    return fb
 
 
 def closed_loop_stage(stage, kind, controller, trainable, opt_cfg, T, state, run, writer, plant_for_epoch,

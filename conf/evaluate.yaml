@@ -4,10 +4,12 @@ defaults:
   - _self_
 
 run_dir: null           # a train run dir (reads .hydra/config.yaml and checkpoints/)
-checkpoint: null        # or one checkpoint file (fngs.pt / last.pt) inside a run dir
-scenario_name: null     # "all" runs every scenario of conf/scenario; null: the scenario group above
-device: cpu             # torch device
+checkpoint: null        # or one checkpoint file (e.g. <run>/checkpoints/fngs.pt); its run's config is used
+device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64
+horizon: null           # s, overrides every scenario's horizon (null: the scenario's own)
+dt: null                # s, integration step (null: the run's trainer.eval_dt)
+integrator: null        # semi_implicit, rk4 or euler (null: the run's trainer.eval_integrator)
 
 hydra:
   run:

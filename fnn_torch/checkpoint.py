@@ -28,7 +28,7 @@ def library_versions() -> dict[str, str]:
 
     from . import __version__
 
-    return {"fnn_torch": __version__, "torch": torch.__version__, "numpy": numpy.__version__}
+    return {"fnn_torch": str(__version__), "torch": str(torch.__version__), "numpy": str(numpy.__version__)}  # plain str: TorchVersion is not weights_only-safe
 
 
 def save_checkpoint(path: str | os.PathLike, data: dict) -> Path:

@@ -24,7 +24,8 @@ from .proposed import FNNController
 from .robot import RobotModel, load_robot
 
 __all__ = ["ConfigError", "validate", "build_robot", "build_plant", "build_scenario", "build_randomization",
-           "build_ffnn", "build_fngs", "build_pid", "build_baseline", "dtype_of", "CONTROLLER_NAMES"]
+           "build_ffnn", "build_fngs", "build_pid", "build_baseline", "build_fnn_controller", "pid_feedback", "dtype_of",
+           "CONTROLLER_NAMES"]
 
 CONTROLLER_NAMES = ("fnn", "pid", "ctc", "mrgs", "ffnn_pid")
 
@@ -57,7 +58,7 @@ SCHEMA: dict[str, Any] = {
                 "save_every": int, "val_every": int, "histograms_every": int, "figures_every": int,
                 "val_horizon": NUM, "eval_horizon": NUM, "eval_dt": NUM, "eval_integrator": str, "stop_after": (int, type(None)),
                 "progress": bool},
-    "scenario": {"name": str, "reference": _REF, "horizon": NUM, "payload": NUM, "step": bool, "coupling": bool,
+    "scenario": {"name": str, "robot": (str, list, type(None)), "reference": _REF, "horizon": NUM, "payload": NUM, "step": bool, "coupling": bool,
                  "grid": (dict, type(None))},
 }
 CONTROLLER_SCHEMA = {
@@ -213,3 +214,11 @@ def build_fnn_controller(feedforward, feedback, nominal: RobotModel, mode: str, 
     return FNNController(feedforward, feedback, nominal=nominal if (mode == "torque" and decoupling) else None,
                          mode=mode, nominal_bias=nominal_bias and mode == "torque")
 
+
+
+def pid_feedback(pid: TunablePID, nominal: RobotModel, mode: str, control_dt: float) -> TunablePID:
+    """The tuned PID's gains as a bare feedback compensator (no position feed-forward), for FF-NN + PID."""
+    fb = build_pid({"gains": {mode: {"kp": 1.0, "ki": 1.0, "kd": 1.0}}, "integral_limit": pid.integral_limit}, nominal, mode,
+                   control_dt, feedback_only=True)
+    fb.load_state_dict(pid.state_dict())
+    return fb

@@ -27,6 +27,7 @@ class Scenario:
     """A paper scenario (SPEC §8): reference, horizon, payload and which metrics matter."""
 
     name: str
+    robot: str | list | None = None  # robot(s) the scenario is defined for (None: any)
     reference: dict = field(default_factory=lambda: {"kind": "sine"})  # {"kind": ..., **params}, per-joint lists allowed
     horizon: float = 10.0  # s
     payload: float = 0.0  # kg at the tool, added to the true plant

@@ -17,7 +17,8 @@ import torch  # noqa: E402
 
 from .fuzzy import FNGS, SETS  # noqa: E402
 
-__all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "plot_trajectory", "save_figure"]
+__all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "plot_trajectory", "plot_comparison",
+           "plot_gains", "plot_fn_output", "plot_robustness", "save_figure"]
 
 
 def save_figure(fig, path: str | Path | None) -> None:
@@ -125,5 +126,93 @@ def plot_trajectory(traj, element: int = 0, path: str | Path | None = None, titl
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_comparison(trajs: dict, element: int = 0, path: str | Path | None = None, title: str = "", response: bool = False):
+    """Every controller's error (or response, for steps) per joint on common axes (paper Fig. 6-8)."""
+    first = next(iter(trajs.values()))
+    n = first.q.shape[-1]
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.4), squeeze=False)
+    t = first.t.cpu().numpy()
+    for j in range(n):
+        ax = axes[0, j]
+        if response:
+            ax.plot(t, first.q_ref[:, element, j].cpu().numpy(), "k--", lw=1, label="reference")
+        for name, traj in trajs.items():
+            y = traj.q if response else traj.error
+            ax.plot(t, y[:, element, j].cpu().numpy(), lw=1.1, label=name)
+        ax.set_title(f"joint {j}")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("q [rad]" if response else "e [rad]")
+    axes[0, -1].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_gains(traj, element: int = 0, path: str | Path | None = None):
+    """Scheduled gains K_p(t), K_i(t), K_v(t) (eq. 30) of the FN-GS along a run."""
+    keys = [k for k in ("Kp", "Ki", "Kv") if k in traj.info]
+    n = traj.q.shape[-1]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2), squeeze=False)
+    t = traj.t.cpu().numpy()
+    for ax, key in zip(axes[0], keys):
+        for j in range(n):
+            ax.plot(t, traj.info[key][:, element, j].cpu().numpy(), lw=1, label=f"joint {j}")
+        ax.set_title(f"{key}(t)")
+        ax.set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+@torch.no_grad()
+def plot_fn_output(trajs: dict, element: int = 0, path: str | Path | None = None):
+    """The FN-GS output u_FN per joint for several runs (paper Fig. 12: with and without payload)."""
+    first = next(iter(trajs.values()))
+    n = first.q.shape[-1]
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.2), squeeze=False)
+    t = first.t.cpu().numpy()
+    for j in range(n):
+        for label, traj in trajs.items():
+            axes[0, j].plot(t, traj.info["u_fb"][:, element, j].cpu().numpy(), lw=1, label=label)
+        axes[0, j].set_title(f"u_FN, joint {j}")
+        axes[0, j].set_xlabel("t [s]")
+    axes[0, -1].legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
+def plot_robustness(grid: dict, axes: dict, path: str | Path | None = None):
+    """Heat maps of RMSE over payload × friction scale (inertia scale nearest 1), one per controller."""
+    import numpy as np
+
+    points = grid["points"]
+    inertias = sorted({p["inertia_scale"] for p in points})
+    mid = min(inertias, key=lambda v: abs(v - 1.0))
+    payloads, frictions = axes["payload"], axes["friction_scale"]
+    names = list(grid["rmse"])
+    fig, axs = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.2), squeeze=False)
+    vmax = max(max(v) for v in grid["rmse"].values())
+    for ax, name in zip(axs[0], names):
+        img = np.full((len(payloads), len(frictions)), np.nan)
+        for p, v in zip(points, grid["rmse"][name]):
+            if p["inertia_scale"] == mid:
+                img[payloads.index(p["payload"]), frictions.index(p["friction_scale"])] = v
+        im = ax.imshow(img, origin="lower", cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
+        ax.set_xticks(range(len(frictions)), [f"{f:g}" for f in frictions])
+        ax.set_yticks(range(len(payloads)), [f"{p:g}" for p in payloads])
+        ax.set_xlabel("friction scale")
+        ax.set_title(name)
+    axs[0, 0].set_ylabel("payload [kg]")
+    fig.colorbar(im, ax=axs[0].tolist(), label=f"RMSE [rad] (inertia x{mid:g})")
     save_figure(fig, path)
     return fig

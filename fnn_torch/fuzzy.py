@@ -169,7 +169,9 @@ class FNGS(nn.Module):
         """
         logA = self.log_memberships(e_p, e_v)
         log_mu = (logA[..., 0, :, None] + logA[..., 1, None, :]).flatten(-2)
-        return torch.softmax(log_mu, -1)
+        # softmax written out: torch.softmax's threaded kernel costs milliseconds on (B, n, 9) inputs
+        mu = torch.exp(log_mu - log_mu.detach().amax(-1, keepdim=True))
+        return mu / mu.sum(-1, keepdim=True)
 
     def scheduled_gains(self, e_p: torch.Tensor, e_v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(K_p, K_i, K_v, μ̄): eq. 30's equivalent gains, each (..., n), and the strengths (..., n, 9)."""

@@ -1,5 +1,6 @@
 # Robustness grid: payload x friction x inertia, batched in one rollout (evaluate.py).
 name: robustness
+robot: null              # any robot
 reference: {kind: sine, amplitude: 0.0174533, omega: 1.0}  # rad, rad/s
 horizon: 10.0           # s
 payload: 0.0            # kg (the grid adds its own)

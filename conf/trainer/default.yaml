@@ -14,14 +14,14 @@ dt: 0.002               # s, integration step of training rollouts (evaluation u
 control_dt: 0.002       # s, control period (ZOH)
 integrator: semi_implicit  # training integrator: semi_implicit, rk4 or euler
 truncate_every: null    # control steps between detaches (truncated BPTT), null = full BPTT
-checkpoint_every: 100   # control steps per gradient-checkpointing segment, null = store everything
+checkpoint_every: null  # control steps per gradient-checkpointing segment, null = store everything (fastest; memory is small here)
 save_every: 5           # epochs between last.pt writes
 val_every: 10           # epochs between validation rollouts (val/rmse_j*)
 histograms_every: 10    # epochs between TensorBoard histograms
 figures_every: 25       # epochs between TensorBoard figures
-val_horizon: 2.0        # s, horizon of validation rollouts (scenario reference)
+val_horizon: 1.0        # s, horizon of validation rollouts (scenario reference)
 eval_horizon: 10.0      # s, horizon of the final evaluation table
 eval_dt: 0.001          # s, integration step of the final evaluation
-eval_integrator: rk4    # integrator of the final evaluation
+eval_integrator: semi_implicit  # integrator of the final evaluation (rk4 is about 3x slower)
 stop_after: null        # testing aid: stop (as if killed) after this many stage-2 epochs in total
 progress: true          # tqdm progress bars

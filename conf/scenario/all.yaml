@@ -1,0 +1,8 @@
+# evaluate.py only: every scenario of this group that is defined for the run's robot.
+name: all
+robot: null             # any robot
+reference: {kind: sine} # unused
+horizon: 10.0           # s, unused
+payload: 0.0            # kg, unused
+step: false             # unused
+coupling: false         # unused

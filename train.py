@@ -208,8 +208,9 @@ def stage1_ffnn(plant, section, task, T, n, seed, writer, dtype, device):
     fit_ffnn(ffnn, (q, qd, qdd), target, iterations, lr=T["ffnn"]["lr"], batch_size=T["ffnn"]["batch_size"], seed=seed, on_step=log)
     bar.close()
     if ffnn.activation == "linear":
+        offsets = ffnn.effective_offset().tolist()
         for j, row in enumerate(ffnn.effective_coefficients().tolist()):
-            print(f"FF-NN joint {j}: effective coefficients {[round(c, 5) for c in row]}")
+            print(f"FF-NN joint {j}: u_FF = {' + '.join(f'{c:.5g} {x}' for c, x in zip(row, ('r', 'dr', 'ddr')))} + {offsets[j]:.5g}")
     return ffnn
 
 

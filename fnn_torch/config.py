@@ -37,7 +37,7 @@ class ConfigError(ValueError):
 NUM = (int, float)
 OPT_NUM = (int, float, type(None))
 _GAINS = {"servo": dict, "torque": dict}
-_FFNN = {"hidden": int, "activation": str, "all_joints": bool, "target": str}
+_FFNN = {"hidden": int, "activation": str, "all_joints": bool, "bias": bool, "target": str}
 _REF = {"kind": str, "*": object}  # generator parameters are checked by the generator itself
 SCHEMA: dict[str, Any] = {
     "seed": int, "device": str, "dtype": str, "resume": bool, "experiment_name": str,
@@ -170,7 +170,7 @@ def _gains(section: dict, mode: str) -> dict:
 
 def build_ffnn(section: dict, dof: int, input_scale=None, output_scale=None, seed: int = 0) -> FFNN:
     return FFNN(dof, hidden=section["hidden"], activation=section["activation"], all_joints=section["all_joints"],
-                input_scale=input_scale, output_scale=output_scale, seed=seed)
+                input_scale=input_scale, output_scale=output_scale, seed=seed, bias=section["bias"])
 
 
 def _inertia_scale(nominal: RobotModel) -> torch.Tensor:

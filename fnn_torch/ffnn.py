@@ -13,7 +13,9 @@ trained on ``E = ½ (Φ̂ - Φ)²`` (eq. 14). For the linear network the input-o
 eq. 9 it converges to the inverse dynamics of eq. 10, ``c = [1, k_v/k_p, J/k_p]``.
 
 Inputs are divided by ``input_scale`` and the output multiplied by ``output_scale`` (both stored
-with the model as buffers) so the weights are O(1) whatever the units.
+with the model as buffers) so the weights are O(1) whatever the units. ``bias=True`` adds an output
+bias to the linear network (an extension: it lets the feed-forward carry a constant torque such as
+gravity at the working point; the paper's network has none).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ class FFNN(nn.Module):
     """Per-joint feed-forward network u_FF = FFNN(q_d, q̇_d, q̈_d), shapes (..., n) -> (..., n)."""
 
     def __init__(self, dof: int, hidden: int = 4, activation: str = "linear", all_joints: bool = False,
-                 input_scale=None, output_scale=None, seed: int | None = None):
+                 input_scale=None, output_scale=None, seed: int | None = None, bias: bool = False):
         super().__init__()
         if not (isinstance(dof, int) and dof >= 1):
             raise ValueError(f"dof must be a positive integer, got {dof!r}")
@@ -41,6 +43,7 @@ class FFNN(nn.Module):
         if activation not in FFNN_ACTIVATIONS:
             raise ValueError(f'unknown FF-NN activation "{activation}"; choose one of {", ".join(FFNN_ACTIVATIONS)}')
         self.dof, self.hidden, self.activation, self.all_joints = dof, hidden, activation, bool(all_joints)
+        self.bias = bool(bias) or activation != "linear"  # tanh units always have biases
         m = 3 * dof if all_joints else 3
         self.inputs = m
         gen = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -49,6 +52,7 @@ class FFNN(nn.Module):
         self.w2 = nn.Parameter((torch.rand(dof, hidden, generator=gen, dtype=torch.float64) * 2 - 1) / math.sqrt(hidden))  # ω_i
         if activation != "linear":  # the paper's linear network has no biases
             self.b1 = nn.Parameter(torch.zeros(dof, hidden, dtype=torch.float64))
+        if self.bias:
             self.b2 = nn.Parameter(torch.zeros(dof, dtype=torch.float64))
         self.register_buffer("input_scale", self._scale(input_scale, (dof, m), "input_scale"))
         self.register_buffer("output_scale", self._scale(output_scale, (dof,), "output_scale"))
@@ -67,7 +71,8 @@ class FFNN(nn.Module):
         return s
 
     def model_args(self) -> dict:
-        return {"dof": self.dof, "hidden": self.hidden, "activation": self.activation, "all_joints": self.all_joints}
+        return {"dof": self.dof, "hidden": self.hidden, "activation": self.activation, "all_joints": self.all_joints,
+                "bias": self.bias}
 
     def features(self, q_d: torch.Tensor, qd_d: torch.Tensor, qdd_d: torch.Tensor) -> torch.Tensor:
         """Network inputs (..., n, m): per joint [r, ṙ, r̈] (eq. 11) or the whole x1 (eq. 8), unscaled."""
@@ -83,7 +88,7 @@ class FFNN(nn.Module):
         if self.activation != "linear":
             psi = FFNN_ACTIVATIONS[self.activation](psi + self.b1.to(q_d.dtype))
         out = (w2 * psi).sum(-1)  # Φ̂ (..., n), eq. 12
-        if self.activation != "linear":
+        if self.bias:
             out = out + self.b2.to(q_d.dtype)
         return out * self.output_scale.to(q_d.dtype)
 
@@ -93,3 +98,9 @@ class FFNN(nn.Module):
             raise ValueError(f"effective_coefficients() needs the linear network; this one uses {self.activation!r} units")
         c = (self.w2.unsqueeze(-1) * self.w1).sum(-2)  # W2 · W1, (n, m)
         return self.output_scale.unsqueeze(-1) * c / self.input_scale
+
+    def effective_offset(self) -> torch.Tensor:
+        """Constant term (n,) of the linear network's map (zero without ``bias``)."""
+        if self.activation != "linear":
+            raise ValueError(f"effective_offset() needs the linear network; this one uses {self.activation!r} units")
+        return self.output_scale * self.b2 if self.bias else torch.zeros_like(self.output_scale)

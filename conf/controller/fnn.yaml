@@ -4,10 +4,11 @@ ffnn:
   hidden: 4             # hidden units of each joint's 3-4-1 network
   activation: linear    # linear (eq. 12-13) or tanh
   all_joints: false     # true: every joint's net sees x1 = [q_d, qd_d, qdd_d] of all joints (eq. 8)
+  bias: true            # output bias (an extension: carries gravity at the working point); false = the paper's net
   target: full          # FF-NN target in torque mode: full torque or eq6 (gravity, Coulomb excluded)
 fngs:
-  error_scale: 0.01     # rad, e_p at which a membership function reads "big"
-  rate_scale: 0.05      # rad/s, same for e_v
+  error_scale: 0.1      # rad, e_p at which a membership function reads "big"
+  rate_scale: 0.5       # rad/s, same for e_v
   centers: [-1.0, 0.0, 1.0]  # NB, S, PB centres in scaled units
   width: 0.6            # Gaussian sigma in scaled units
   membership: gaussian  # gaussian, bell or triangular

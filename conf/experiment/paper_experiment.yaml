@@ -11,4 +11,4 @@ task:
   reference: {kind: random_smooth, amplitude: 0.5, bandwidth: 1.5, n_components: 4}  # rad, Hz
   randomization: {payload: [0.0, 1.0], friction_scale: [0.5, 2.0], inertia_scale: [0.9, 1.1]}
 controller:
-  fngs: {error_scale: 0.02, rate_scale: 0.2}
+  fngs: {error_scale: 0.2, rate_scale: 2.0}   # rad, rad/s: larger motions than the paper simulation

@@ -211,8 +211,8 @@ def robustness(scenario, grid, plant, controllers, rollout, fig_dir) -> dict:
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 def main(cfg: DictConfig) -> dict:
     config = OmegaConf.to_container(cfg, resolve=True)
-    validate(config, sections=["scenario"])
     try:
+        validate(config, sections=["scenario"])
         return evaluate(config, Path(HydraConfig.get().runtime.output_dir))
     except (CheckpointError, ConfigError) as exc:
         raise SystemExit(f"error: {exc}") from None

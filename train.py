@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from fnn_torch import figures
 from fnn_torch.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from fnn_torch.config import (build_baseline, build_ffnn, build_fngs, build_fnn_controller, build_pid, build_plant,
+from fnn_torch.config import (ConfigError, build_baseline, build_ffnn, build_fngs, build_fnn_controller, build_pid, build_plant,
                               build_randomization, build_robot, build_scenario, dtype_of, pid_feedback, validate)
 from fnn_torch.evaluation import Scenario, evaluate_scenario, format_table, scenario_reference
 from fnn_torch.plant import randomize_plant
@@ -317,11 +317,10 @@ def hparams(config: dict) -> dict:
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float:
-    config = validate(OmegaConf.to_container(cfg, resolve=True))
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        return train(config, run_dir)
-    except CheckpointError as exc:
+        config = validate(OmegaConf.to_container(cfg, resolve=True))
+        return train(config, Path(HydraConfig.get().runtime.output_dir))
+    except (CheckpointError, ConfigError) as exc:
         raise SystemExit(f"error: {exc}") from None
 
 

@@ -35,7 +35,7 @@ from fnn_torch.rollout import simulate
 from fnn_torch.serialization import controller_from_dict
 
 CONF = Path(__file__).resolve().parent / "conf"
-REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "effort", "saturation_fraction"),
+REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "effort", "saturation_fraction"),
                   True: ("overshoot", "rise_time", "settling_time", "steady_state_error", "rmse")}
 
 

@@ -201,13 +201,16 @@ def plot_robustness(grid: dict, axes: dict, path: str | Path | None = None):
     payloads, frictions = axes["payload"], axes["friction_scale"]
     names = list(grid["rmse"])
     fig, axs = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.2), squeeze=False)
+    from matplotlib.colors import LogNorm
+
     vmax = max(max(v) for v in grid["rmse"].values())
+    vmin = max(min(min(v) for v in grid["rmse"].values()), vmax * 1e-6, 1e-12)  # log scale: failures and successes both visible
     for ax, name in zip(axs[0], names):
         img = np.full((len(payloads), len(frictions)), np.nan)
         for p, v in zip(points, grid["rmse"][name]):
             if p["inertia_scale"] == mid:
                 img[payloads.index(p["payload"]), frictions.index(p["friction_scale"])] = v
-        im = ax.imshow(img, origin="lower", cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
+        im = ax.imshow(img, origin="lower", cmap="viridis", norm=LogNorm(vmin=vmin, vmax=vmax), aspect="auto")
         ax.set_xticks(range(len(frictions)), [f"{f:g}" for f in frictions])
         ax.set_yticks(range(len(payloads)), [f"{p:g}" for p in payloads])
         ax.set_xlabel("friction scale")

@@ -118,4 +118,4 @@ class ClosedLoopTrainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.parameters, self.clip) if self.clip else torch.tensor(0.0)
         self.optimizer.step()
         rmse = traj.error.detach().pow(2).mean((0, 1)).sqrt()
-        return {"loss": float(loss), "grad_norm": float(grad_norm), **{f"rmse_j{j}": float(v) for j, v in enumerate(rmse)}}
+        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm), **{f"rmse_j{j}": float(v) for j, v in enumerate(rmse)}}

@@ -97,6 +97,8 @@ def robot_matches(scenario_robot, name: str) -> bool:
 
 def evaluate(cfg: dict, out_dir: Path) -> dict:
     dtype, device = dtype_of(cfg["dtype"]), torch.device(cfg["device"])
+    if cfg["num_threads"]:
+        torch.set_num_threads(cfg["num_threads"])
     ckpt_dir, train_cfg = locate(cfg)
     validate(train_cfg, sections=["robot", "plant", "controller", "baselines", "trainer"])
     full, locked = build_robot(train_cfg["robot"], dtype, device)

@@ -77,6 +77,8 @@ def train(config: dict, run_dir: Path) -> float:
     dtype, device = dtype_of(config["dtype"]), torch.device(config["device"])
     seed = config["seed"]
     seed_everything(seed)
+    if config["num_threads"]:
+        torch.set_num_threads(config["num_threads"])
 
     # -- build: true plant (payload, locked joints) and the controllers' nominal model ----------
     full_robot, locked = build_robot(config["robot"], dtype, device)
@@ -293,11 +295,12 @@ def validate_and_log(tag, controller, plant, val_ref, rollout, writer, step, fig
 
 def log_memberships(fngs, writer, step):
     names = ("NB", "S", "PB")
+    centers, widths = fngs.centers.detach(), fngs.widths.detach()
     for j in range(fngs.dof):
         for k, inp in enumerate(("ep", "ev")):
             for s, set_name in enumerate(names):
-                writer.add_scalar(f"fngs/center_j{j}_{inp}_{set_name}", float(fngs.centers[j, k, s]), step)
-                writer.add_scalar(f"fngs/width_j{j}_{inp}_{set_name}", float(fngs.widths[j, k, s]), step)
+                writer.add_scalar(f"fngs/center_j{j}_{inp}_{set_name}", float(centers[j, k, s]), step)
+                writer.add_scalar(f"fngs/width_j{j}_{inp}_{set_name}", float(widths[j, k, s]), step)
 
 
 def hparams(config: dict) -> dict:

@@ -5,6 +5,7 @@ defaults:
 
 run_dir: null           # a train run dir (reads .hydra/config.yaml and checkpoints/)
 checkpoint: null        # or one checkpoint file (e.g. <run>/checkpoints/fngs.pt); its run's config is used
+num_threads: 1          # torch intra-op threads (small-batch rollouts run fastest on one; null = torch's default)
 device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64
 horizon: null           # s, overrides every scenario's horizon (null: the scenario's own)

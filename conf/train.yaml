@@ -12,6 +12,7 @@ defaults:
   - experiment: paper_simulation
   - _self_
 
+num_threads: 1          # torch intra-op threads (small-batch rollouts run fastest on one; null = torch's default)
 seed: 0                 # master seed (references, randomization, initial weights)
 device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64

@@ -40,7 +40,7 @@ _GAINS = {"servo": dict, "torque": dict}
 _FFNN = {"hidden": int, "activation": str, "all_joints": bool, "bias": bool, "target": str}
 _REF = {"kind": str, "*": object}  # generator parameters are checked by the generator itself
 SCHEMA: dict[str, Any] = {
-    "seed": int, "device": str, "dtype": str, "resume": bool, "experiment_name": str,
+    "seed": int, "num_threads": (int, type(None)), "device": str, "dtype": str, "resume": bool, "experiment_name": str,
     "robot": {"name": str, "locked": dict, "active": (list, type(None)), "locked_at": NUM},
     "plant": {"mode": str, "friction": list, "friction_eps": NUM, "stribeck_velocity": NUM,
               "servo": {"kp": NUM, "ka": NUM, "kv": NUM, "voltage_limit": NUM}, "deadzone": NUM, "backlash": NUM,

@@ -174,11 +174,16 @@ class ComputedTorque(Controller):
         self.dof = robot.dof
         self.kp = _as_gain(kp, self.dof, "kp")
         self.ki = _as_gain(ki, self.dof, "ki")
-        self.kv = 2.0 * self.kp.sqrt() if kv is None else _as_gain(kv, self.dof, "kv")
+        self._kv = None if kv is None else _as_gain(kv, self.dof, "kv")
         self.dt = _check_dt(dt)
         if not integral_limit > 0:
             raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
         self.integral_limit = float(integral_limit)
+
+    @property
+    def kv(self) -> torch.Tensor:
+        """k_v, by default 2 √k_p (critical damping, eq. 5), derived at each call so it follows k_p."""
+        return 2.0 * self.kp.sqrt() if self._kv is None else self._kv
 
     def __call__(self, state, ref, meas):
         (q_d, qd_d, qdd_d), (q, qd) = ref, meas

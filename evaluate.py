@@ -165,12 +165,10 @@ def verdict(result: dict) -> str:
     mean = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in ctrls.items()}
     best = min(mean, key=mean.get)
     sentence = f"Lowest mean RMSE: **{best}** ({mean[best]:.3g} rad)."
-    if "fnn" in mean and "pid" in mean:
-        ratio = mean["pid"] / mean["fnn"] if mean["fnn"] > 0 else math.inf
-        word = "below" if ratio > 1 else "above"
-        sentence += f" The proposed controller's mean RMSE is {ratio:.2f}x {word} the tuned PID's" if ratio > 1 else \
-            f" The proposed controller's mean RMSE is {1 / ratio:.2f}x the tuned PID's (PID wins here)"
-        sentence += "."
+    if "fnn" in mean and "pid" in mean and mean["fnn"] > 0:
+        ratio = mean["pid"] / mean["fnn"]
+        sentence += (f" Tuned PID / proposed mean RMSE = {ratio:.2f}: the proposed controller is "
+                     + ("better." if ratio > 1 else "worse here (the PID wins)."))
     return sentence
 
 

@@ -9,8 +9,8 @@ defaults:
   - controller@baselines.pid: pid      # the PID baseline (tuned), CTC and MRGS for the comparison
   - controller@baselines.ctc: ctc
   - controller@baselines.mrgs: mrgs
-  - experiment: paper_simulation
   - _self_
+  - experiment: paper_simulation   # last, so an experiment file can override any key above
 
 num_threads: 1          # torch intra-op threads (small-batch rollouts run fastest on one; null = torch's default)
 seed: 0                 # master seed (references, randomization, initial weights)

@@ -107,8 +107,16 @@ def _check(value, schema, key: str) -> None:
 
 
 def validate(cfg: dict, sections=None) -> dict:
-    """Check ``cfg`` (a plain dict) against the schema; returns it unchanged."""
-    for name in sections or [k for k in SCHEMA if k in cfg]:
+    """Check ``cfg`` (a plain dict) against the schema; returns it unchanged.
+
+    Without ``sections`` the whole training config is checked, top-level keys included;
+    with ``sections`` only those (the evaluator checks the training config's sections it uses).
+    """
+    if sections is None:
+        unknown = sorted(set(cfg) - set(SCHEMA) - {"hydra"})
+        if unknown:
+            raise ConfigError(f"config key {unknown[0]} is unknown; allowed top-level keys: {', '.join(SCHEMA)}")
+    for name in sections or list(SCHEMA):
         if name not in cfg:
             raise ConfigError(f"config key {name} is missing")
         _check(cfg[name], SCHEMA[name], name)

@@ -1,5 +1,5 @@
 # Ablation: the trained FF-NN + a fixed-gain PID (tuned like the PID baseline).
-name: ffnn_pid
+name: ffnn_pid              # controller type (fnn, pid, ctc, mrgs, ffnn_pid)
 ffnn:
   hidden: 4             # hidden units per joint
   activation: linear    # linear or tanh

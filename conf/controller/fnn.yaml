@@ -1,5 +1,5 @@
 # The proposed controller (Fig. 1/2): FF-NN feed-forward + FN-GS feedback, decoupled by M_hat(q) in torque mode.
-name: fnn
+name: fnn                   # controller type (fnn, pid, ctc, mrgs, ffnn_pid)
 ffnn:
   hidden: 4             # hidden units of each joint's 3-4-1 network
   activation: linear    # linear (eq. 12-13) or tanh

@@ -1,5 +1,5 @@
 # evaluate.py only: every scenario of this group that is defined for the run's robot.
-name: all
+name: all                   # scenario name (names the report section)
 robot: null             # any robot
 reference: {kind: sine} # unused
 horizon: 10.0           # s, unused

@@ -1,5 +1,5 @@
 # Experiment (Fig. 12): as experiment_sine with a 1 kg weight at the tip.
-name: experiment_payload
+name: experiment_payload    # scenario name (names the report section)
 robot: [puma560, one_link]  # robots the scenario is defined for: the 6-axis arm (joint 1 driven) or the servo
 reference: {kind: sine, amplitude: 0.5235988, omega: 6.2831853}  # rad, rad/s
 horizon: 5.0            # s

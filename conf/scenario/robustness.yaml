@@ -1,5 +1,5 @@
 # Robustness grid: payload x friction x inertia, batched in one rollout (evaluate.py).
-name: robustness
+name: robustness            # scenario name (names the report section)
 robot: null              # any robot
 reference: {kind: sine, amplitude: 0.0174533, omega: 1.0}  # rad, rad/s
 horizon: 10.0           # s

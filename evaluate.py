@@ -29,7 +29,7 @@ from fnn_torch import metrics as M
 from fnn_torch.checkpoint import CheckpointError, check_fingerprint, load_checkpoint
 from fnn_torch.config import (ConfigError, build_baseline, build_fnn_controller, build_plant, build_robot, build_scenario,
                               dtype_of, pid_feedback, validate)
-from fnn_torch.evaluation import evaluate_scenario, format_table, scenario_reference
+from fnn_torch.evaluation import evaluate_scenario, format_table, scenario_reference, trajectory_metrics
 from fnn_torch.plant import randomize_plant
 from fnn_torch.rollout import simulate
 from fnn_torch.serialization import controller_from_dict
@@ -144,7 +144,7 @@ def evaluate(cfg: dict, out_dir: Path) -> dict:
         report += ["## skipped", "", *[f"- {s}" for s in skipped], ""]
     writer.close()
     out = results[0] if len(results) == 1 else {"scenarios": results}
-    (out_dir / "metrics.json").write_text(json.dumps(out, indent=2, default=_nan_safe))
+    (out_dir / "metrics.json").write_text(json.dumps(_nan_to_null(out), indent=2, allow_nan=False))
     with open(out_dir / "metrics.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["scenario", "robot", "controller", "metric", *[f"j{j}" for j in range(nominal.dof)]])
@@ -155,7 +155,12 @@ def evaluate(cfg: dict, out_dir: Path) -> dict:
     return out
 
 
-def _nan_safe(x):
+def _nan_to_null(x):
+    """NaN (e.g. a settling time past the horizon) as JSON null: strict JSON has no NaN."""
+    if isinstance(x, dict):
+        return {k: _nan_to_null(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_nan_to_null(v) for v in x]
     return None if isinstance(x, float) and math.isnan(x) else x
 
 
@@ -201,7 +206,7 @@ def robustness(scenario, grid, plant, controllers, rollout, fig_dir) -> dict:
     for name, ctrl in controllers.items():
         with torch.no_grad():
             traj = simulate(batched, ctrl, ref, **rollout)
-        values = M.tracking_metrics(traj.t, traj.error)
+        values = trajectory_metrics(traj, batched)
         result["controllers"][name] = M.summarize(values)
         result["grid"]["rmse"][name] = values["rmse"].mean(-1).tolist()  # per grid point, mean over joints
     figures.plot_robustness(result["grid"], axes, path=fig_dir / "robustness.png")

@@ -210,8 +210,11 @@ def test_load_refuses_other_architecture():
     with pytest.raises(ValueError, match=r"'w1'.*\(1, 5, 3\).*\(1, 4, 3\)"):
         controller_from_dict(data)
     tanh = controller_to_dict(FFNN(1, activation="tanh"))
-    tanh["model_args"]["activation"] = "linear"  # b1, b2 are not part of a linear net
+    tanh["model_args"].update(activation="linear", bias=False)  # b1, b2 are not part of a bias-free linear net
     with pytest.raises(ValueError, match=r"unexpected \['b1', 'b2'\]"):
+        controller_from_dict(tanh)
+    tanh["model_args"]["bias"] = True  # a linear net with an output bias has b2 but no hidden biases
+    with pytest.raises(ValueError, match=r"unexpected \['b1'\]"):
         controller_from_dict(tanh)
     with pytest.raises(ValueError, match="for 1 joints, but the robot has 2"):
         controller_from_dict(controller_to_dict(FFNN(1)), dof=2)
@@ -235,3 +238,22 @@ def test_load_refuses_other_architecture():
 def test_bad_arguments_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
         FFNN(**kwargs)
+
+
+def test_output_bias_recovers_a_constant_offset():
+    """bias=True: u = c·[r, ṙ, r̈] + b is fitted exactly (the offset carries gravity at a working point)."""
+    from fnn_torch.training import fit_ffnn
+
+    torch.manual_seed(0)
+    r, rd, rdd = (torch.randn(2048, 1, dtype=torch.float64) for _ in range(3))
+    coeffs, offset = torch.tensor([1.0, 0.25, 0.0155], dtype=torch.float64), 0.16
+    u = coeffs[0] * r + coeffs[1] * rd + coeffs[2] * rdd + offset
+    net = FFNN(1, bias=True, seed=0, output_scale=u.std(0))
+    fit_ffnn(net, (r, rd, rdd), u, iterations=1500, lr=0.02, batch_size=256)
+    torch.testing.assert_close(net.effective_coefficients()[0].detach(), coeffs, rtol=0.01, atol=1e-4)
+    assert float(net.effective_offset()[0].detach()) == pytest.approx(offset, rel=0.01)
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    assert float(net(zero, zero, zero).detach()) == pytest.approx(float(net.effective_offset()[0].detach()), rel=1e-12)
+    assert FFNN(1).effective_offset().tolist() == [0.0]  # the paper's bias-free network
+    with pytest.raises(ValueError, match="linear network"):
+        FFNN(1, activation="tanh").effective_offset()

@@ -94,7 +94,7 @@ def test_builtin_limits_and_actuators():
     close(puma.actuators.static, puma.actuators.coulomb)
     two = load_robot("two_link")
     assert torch.isinf(two.actuators.voltage_limit).sum() == 0
-    assert torch.all(torch.isinf(puma.actuators.voltage_limit))  # not given: unbounded
+    assert torch.all(puma.actuators.voltage_limit == 12.0)  # the servo amplifier's V_c in the YAML
 
 
 @pytest.mark.parametrize("name", BUILTIN_ROBOTS)

@@ -61,8 +61,8 @@ def load_controllers(ckpt_dir: Path, train_cfg: dict, nominal, plant, control_dt
     fp, mode, n = nominal.fingerprint(), plant.mode, nominal.dof
     ctrl_cfg = train_cfg["controller"]
 
-    def module(kind):
-        path = ckpt_dir / f"{kind}.pt"
+    def module(name):
+        path, kind = ckpt_dir / f"{name}.pt", "pid" if name == "ffnn_pid" else name
         return controller_from_dict(load_checkpoint(path, kind=kind, robot=fp), kind, n) if path.is_file() else None
 
     ffnn, fngs, pid = module("ffnn"), module("fngs"), module("pid")
@@ -75,7 +75,10 @@ def load_controllers(ckpt_dir: Path, train_cfg: dict, nominal, plant, control_dt
         controllers["pid"] = pid
     for name in ("ctc", "mrgs"):
         controllers[name] = build_baseline(name, train_cfg["baselines"][name], nominal, plant, control_dt)
-    if ffnn is not None and pid is not None:
+    trained_ablation = module("ffnn_pid") if ctrl_cfg["name"] == "ffnn_pid" else None
+    if ffnn is not None and trained_ablation is not None:  # the run's main controller: FF-NN + its own tuned PID
+        controllers["ffnn_pid"] = build_fnn_controller(ffnn, trained_ablation, nominal, mode, ctrl_cfg["decoupling"])
+    elif ffnn is not None and pid is not None:  # the ablation of the end-of-training table
         controllers["ffnn_pid"] = build_fnn_controller(ffnn, pid_feedback(pid, nominal, mode, control_dt), nominal, mode,
                                                        decoupling=False)
     return controllers

@@ -88,6 +88,7 @@ def train(config: dict, run_dir: Path) -> float:
     run = Run(run_dir, config, nominal.fingerprint())
     ctrl_cfg = config["controller"]
     uses_ffnn, stage2 = main_controller_needs(ctrl_cfg["name"])
+    main_file = {"fnn": "fngs", "ffnn_pid": "ffnn_pid", "pid": "pid"}.get(ctrl_cfg["name"])  # checkpoint of the stage-2 part
     randomization = build_randomization(task["randomization"])
     rollout = {"dt": dt, "control_dt": control_dt, "integrator": T["integrator"],
                "truncate_every": T["truncate_every"], "checkpoint_every": T["checkpoint_every"]}
@@ -134,13 +135,13 @@ def train(config: dict, run_dir: Path) -> float:
     # -- stage 2: the main controller's feedback by BPTT (eq. 28) ----------------------------------
     main_ctrl, feedback = build_main(ctrl_cfg, config["baselines"], ffnn, nominal, plant, control_dt)
     if stage2 and state["stage"] == "main":
-        state = closed_loop_stage("main", stage2, main_ctrl, feedback, T[stage2], T, state, run, writer,
+        state = closed_loop_stage("main", main_file, main_ctrl, feedback, T[stage2], T, state, run, writer,
                                   lambda e: plant_for_epoch(e, 0), lambda e: reference_for_epoch(e, 0), rollout,
                                   val_ref, plant, n_ffnn, next_stage="pid")
         if state is None:
             return float("nan")
     elif stage2 and state["stage"] in ("pid", "done"):
-        feedback.load_state_dict(load_checkpoint(run.ckpt / f"{stage2}.pt", kind=stage2, robot=run.fingerprint)["state_dict"])
+        feedback.load_state_dict(load_checkpoint(run.ckpt / f"{main_file}.pt", kind=stage2, robot=run.fingerprint)["state_dict"])
     if state["stage"] == "main":
         state = {"stage": "pid", "epoch": 0}
 
@@ -232,7 +233,7 @@ def build_main(ctrl_cfg, baselines, ffnn, nominal, plant, control_dt):
     return build_baseline(name, ctrl_cfg, nominal, plant, control_dt), None
 
 
-def closed_loop_stage(stage, kind, controller, trainable, opt_cfg, T, state, run, writer, plant_for_epoch,
+def closed_loop_stage(stage, name, controller, trainable, opt_cfg, T, state, run, writer, plant_for_epoch,
                       reference_for_epoch, rollout, val_ref, plant, step0, next_stage, epochs_before=0):
     """Epochs of BPTT with checkpoints every ``save_every`` epochs; returns the next state (None if stopped)."""
     trainer = ClosedLoopTrainer(controller, list(trainable.parameters()), plant_for_epoch, reference_for_epoch,
@@ -243,8 +244,8 @@ def closed_loop_stage(stage, kind, controller, trainable, opt_cfg, T, state, run
         trainer.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"])
     epochs = opt_cfg["epochs"]
-    tag = kind  # TensorBoard namespace: fngs/... or pid/...
-    bar = tqdm(range(start, epochs), desc=f"stage {'2 ' + kind.upper() if stage == 'main' else 'PID baseline'}",
+    tag = name  # TensorBoard namespace and checkpoint name: fngs, ffnn_pid or pid
+    bar = tqdm(range(start, epochs), desc=f"stage {'2 ' + name if stage == 'main' else 'PID baseline'}",
                disable=not T["progress"])
     for epoch in bar:
         stats = trainer.epoch(epoch)
@@ -257,13 +258,13 @@ def closed_loop_stage(stage, kind, controller, trainable, opt_cfg, T, state, run
             validate_and_log(tag, controller, plant, val_ref, rollout, writer, step,
                              figures_now=epoch % T["figures_every"] == 0 or last, trainable=trainable)
         if epoch % T["histograms_every"] == 0 or last:
-            for name, p in trainable.named_parameters():
-                writer.add_histogram(f"{tag}/{name}", p.detach(), step)
-        if kind == "fngs":
+            for pname, p in trainable.named_parameters():
+                writer.add_histogram(f"{tag}/{pname}", p.detach(), step)
+        if hasattr(trainable, "memberships"):  # an FN-GS
             log_memberships(trainable, writer, step)
         done = epoch + 1
         if done % T["save_every"] == 0 or last:
-            run.save_module(kind if stage == "main" else "pid", trainable, {"stage": stage, "epoch": done},
+            run.save_module(name, trainable, {"stage": stage, "epoch": done},
                             {"loss": stats["loss"]})
             nxt = {"stage": next_stage, "epoch": 0} if last else {
                 "stage": stage, "epoch": done, "module": {k: v.detach().clone() for k, v in trainable.state_dict().items()},

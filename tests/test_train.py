@@ -570,3 +570,24 @@ def test_joblib_multirun_two_seeds(tmp_path_factory):
     assert a["config"]["seed"] != b["config"]["seed"]
     assert any(not torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"]), \
         "two seeds trained identical FN-GS weights"
+
+
+def test_ffnn_pid_main_controller_keeps_its_own_checkpoint(tmp_path):
+    """controller=ffnn_pid trains FF-NN + its PID into ffnn_pid.pt; the PID baseline keeps pid.pt, and the
+    evaluator rebuilds the trained ablation from ffnn_pid.pt (same numbers as the end-of-training table)."""
+    run = tmp_path / "ffnn_pid"
+    proc = train_py("trainer=smoke", "controller=ffnn_pid", "trainer.fngs.epochs=1", "trainer.pid.epochs=2", run_dir=run)
+    assert proc.returncode == 0, report(proc)
+    ckpt = run / "checkpoints"
+    assert sorted(p.stem for p in ckpt.glob("*.pt")) == ["ffnn", "ffnn_pid", "last", "pid"]
+    main = load_checkpoint(ckpt / "ffnn_pid.pt", kind="pid")
+    baseline = load_checkpoint(ckpt / "pid.pt", kind="pid")
+    assert not torch.equal(main["state_dict"]["gain_weight"], baseline["state_dict"]["gain_weight"])
+    table_row = next(line for line in (run / "eval.md").read_text().splitlines() if line.startswith("| ffnn_pid "))
+    out = tmp_path / "eval"
+    ev = subprocess.run([sys.executable, "evaluate.py", f"run_dir={run}", "horizon=0.2", "integrator=semi_implicit",
+                         "dt=0.002", f"hydra.run.dir={out}"], cwd=REPO, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    first_rmse = table_row.split("|")[2].strip().strip("*")
+    ev_row = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("| ffnn_pid "))
+    assert ev_row.split("|")[2].strip().strip("*") == first_rmse

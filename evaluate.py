@@ -13,7 +13,6 @@ on the same scenario and plant (the run's own plant config), and writes under it
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
 from pathlib import Path

@@ -7,7 +7,6 @@ the builders then turn sections into robots, plants, references and controllers.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch

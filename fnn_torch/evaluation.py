@@ -6,6 +6,7 @@ Results are plain data: ``{"scenario", "robot", "controllers": {name: {metric: [
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -81,8 +82,6 @@ def _held(reference: Reference, joint: int) -> Reference:
 def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here)."""
     if scenario.payload:
-        import dataclasses
-
         plant = dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
     r = plant.robot
     control_dt = rollout.pop("control_dt", 2e-3)

@@ -408,7 +408,7 @@ def robot_from_urdf(
     chain = pk.build_chain_from_urdf(urdf_text)  # topology, types, limits
 
     # Depth-first walk of pytorch-kinematics' frame tree: a parent precedes its children.
-    joint_names, joint_types, parents, tree, axes, bodies = [], [], [], [], [], []
+    joint_names, joint_types, parents, tree, axes = [], [], [], [], []
     link_body: dict[str, tuple[int, tuple[np.ndarray, np.ndarray]]] = {}
     root = chain._root
     link_body[root.link.name] = (-1, (np.eye(3), np.zeros(3)))

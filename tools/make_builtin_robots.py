@@ -67,7 +67,7 @@ def puma():
                   f"    gear_ratio: {G}        # G",
                   f"    rotor_inertia: {Jm}     # J_m, kg m^2 (motor side); armature G^2 J_m = {G * G * Jm:.5g}",
                   f"    motor_constant: {PUMA_TORQUE[i - 1] / 12.0:.4g}      # K_tau, N m / V: torque_limit / 12 V (servo mode; not in the 1994 data)",
-                  f"    voltage_limit: 12.0      # V",
+                  "    voltage_limit: 12.0      # V",
                   f"    viscous: {G * G * B:.6g}          # N m s / rad, joint side (B = {B} motor side)",
                   f"    coulomb: {G * (abs(tp) + abs(tn)) / 2:.6g}          # N m, joint side (Tc = {tp}, {tn} motor side)",
                   f"    torque_limit: {PUMA_TORQUE[i - 1]}     # N m"]

@@ -126,6 +126,8 @@ class _Joints:
         Xp1 = _blocks(torch.zeros_like(Rt), torch.zeros_like(Rt), -Rt.transpose(-1, -2) @ _skew(Rta), torch.zeros_like(Rt))
         self.X0, self.X1, self.X2 = (x.unbind(0) for x in X.unbind(0))
         self.Xp1 = Xp1.unbind(0)
+        # component-first constants of the RNEA: [a]× (3, 3, 1), [p_tree]× (3, 3, 1), a (3, 1)
+        self.K3 = [(Ka.unsqueeze(-1), Pa.unsqueeze(-1), a.unsqueeze(-1)) for Ka, Pa, a in zip(K.unbind(0), P.unbind(0), self.a)]
 
     def pose(self, i: int, qi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(R_i, p_i) of body i in its parent for joint positions qi (...,)."""
@@ -193,7 +195,44 @@ def _base_acc(robot: RobotModel, like: torch.Tensor, gravity: bool):
 # ---------------------------------------------------------------------------------------------
 # RNEA (RBDA §5.3)
 # ---------------------------------------------------------------------------------------------
+def _rot3(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """R x in the component-first layout: R (3, 3, B'), x (3, B) -> (3, B)."""
+    return torch.addcmul(torch.addcmul(R[:, 0] * x[0], R[:, 1], x[1]), R[:, 2], x[2])
+
+
+def _rot3_t(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Rᵀ x in the component-first layout."""
+    return torch.addcmul(torch.addcmul(R[0] * x[0], R[1], x[1]), R[2], x[2])
+
+
+def _cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a × b in the component-first layout, (3, B)."""
+    return torch.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _rnea_inertia3(robot: RobotModel, batch: torch.Size):
+    """Per body: mass (B',), [h]× and I_o as (3, 3, B'), with B' = 1 for unbatched parameters."""
+    m, h, Io = _body_inertia(robot)
+    if robot.param_batch_shape == ():
+        return [x.reshape(1) for x in m], [_skew(x).unsqueeze(-1) for x in h], [x.unsqueeze(-1) for x in Io]
+    flat = lambda x, tail: x.expand(*batch, *tail).reshape(-1, *tail)  # noqa: E731
+    return ([flat(x, ()) for x in m], [flat(_skew(x), (3, 3)).permute(1, 2, 0) for x in h],
+            [flat(x, (3, 3)).permute(1, 2, 0) for x in Io])
+
+
+_WIDE_BATCH = 256  # batch size from which the component-first RNEA is faster (measured on CPU)
+
+
 def _rnea(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
+    """RNEA (RBDA §5.3, Table 5.1); two layouts of the same recursion, chosen by batch size."""
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], robot.param_batch_shape)
+    if batch.numel() >= _WIDE_BATCH:
+        return _rnea_wide(robot, q, qd, qdd, gravity, armature)
+    return _rnea_narrow(robot, q, qd, qdd, gravity, armature)
+
+
+def _rnea_narrow(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
+    """RNEA in the batch-first layout: few operations, for small batches (per-op overhead bound)."""
     J = _joints(robot)
     m, h, Io = _body_inertia(robot)
     qs, qds, qdds = q.unbind(-1), qd.unbind(-1), qdd.unbind(-1)
@@ -237,6 +276,76 @@ def _rnea(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = 
             n_[lam] = n_[lam] + _rot(R[i], n_[i]) + _cross(p[i], Rf)
             f_[lam] = f_[lam] + Rf
     tau = torch.stack(torch.broadcast_tensors(*tau), -1)
+    if armature:
+        tau = tau + robot.armature * qdd
+    return tau
+
+
+def _rnea_wide(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
+    """RNEA with every spatial quantity in a component-first layout, (3, B) vectors and (3, 3, B)
+    rotations: a handful of large elementwise kernels per step instead of many tiny batched
+    matmuls (2x faster at batch 4096, 2x slower at batch 1). Cross products with a constant
+    vector c are applied as the matrix [c]×.""" 
+    J = _joints(robot)
+    n = J.n
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], robot.param_batch_shape)
+    flat = lambda x: x.expand(*batch, n).reshape(-1, n).T  # (n, B)  # noqa: E731
+    qs, qds, qdds = flat(q).unbind(0), flat(qd).unbind(0), flat(qdd).unbind(0)
+    m, Hx, Io = _rnea_inertia3(robot, batch)
+    K3 = J.K3  # per joint: [a]× (3, 3, 1), [p]× (3, 3, 1), a (3, 1)
+    g0 = (-robot.gravity if gravity else torch.zeros_like(robot.gravity)).unsqueeze(-1)  # (3, 1), base acceleration
+    st, RP, force = [None] * n, [None] * n, [None] * n
+    for i in range(n):
+        Ax, Px, a = K3[i]
+        p = None  # a prismatic joint's origin moves: p(q) = p_tree + R_tree a q, crossed explicitly
+        if J.prismatic[i]:
+            R = J.A0[i].unsqueeze(-1)
+            p = J.p[i].unsqueeze(-1) + J.Rta[i].unsqueeze(-1) * qs[i]
+        else:  # R = A0 + sin q A1 + (1 - cos q) A2 (Rodrigues)
+            s, c = torch.sin(qs[i]), torch.cos(qs[i])
+            R = J.A0[i].unsqueeze(-1) + s * J.A1[i].unsqueeze(-1) + (1 - c) * J.A2[i].unsqueeze(-1)
+        lam = J.parents[i]
+        if lam < 0:  # base at rest, accelerating with -g
+            w = v = dw = None
+            dv = _rot3_t(R, g0)
+        else:
+            w0, v0, dw0, dv0 = st[lam]
+            # ω = Rᵀ ω_λ, v = Rᵀ (v_λ + ω_λ × p) with ω_λ × p = -[p]× ω_λ; likewise for accelerations
+            w = _rot3_t(R, w0)
+            v = _rot3_t(R, v0 - _rot3(Px, w0) if p is None else v0 + _cross3(w0, p))
+            dw = _rot3_t(R, dw0)
+            dv = _rot3_t(R, dv0 - _rot3(Px, dw0) if p is None else dv0 + _cross3(dw0, p))
+        sq = a * qds[i]  # S q̇ along the axis, (3, B)
+        acc = a * qdds[i]
+        if J.prismatic[i]:
+            v = sq if v is None else v + sq
+            if w is None:
+                w = torch.zeros_like(sq)
+                dw = torch.zeros_like(sq)
+            dv = dv + acc - qds[i] * _rot3(Ax, w)  # + ω × S q̇ = -q̇ [a]× ω
+        else:
+            w = sq if w is None else w + sq
+            dw = acc if dw is None else dw + acc - qds[i] * _rot3(Ax, w)  # + ω × S q̇ (zero at the base: ω ∥ a)
+            v = torch.zeros_like(sq) if v is None else v
+            dv = dv - qds[i] * _rot3(Ax, v)  # + v × S q̇
+        # f = I a + v ×* I v with I (ω, v) = (I_o ω + h × v, m v - h × ω)
+        hn = _rot3(Io[i], w) + _rot3(Hx[i], v)
+        hf = m[i] * v - _rot3(Hx[i], w)
+        nf = _rot3(Io[i], dw) + _rot3(Hx[i], dv) + _cross3(w, hn) + _cross3(v, hf)
+        ff = m[i] * dv - _rot3(Hx[i], dw) + _cross3(w, hf)
+        st[i], RP[i], force[i] = (w, v, dw, dv), (R, Px, p), [nf, ff]
+    tau = [None] * n
+    for i in reversed(range(n)):
+        nf, ff = force[i]
+        a = K3[i][2]
+        tau[i] = (a * (ff if J.prismatic[i] else nf)).sum(0)  # τ_i = S_iᵀ f_i
+        lam = J.parents[i]
+        if lam >= 0:  # f_λ += X_iᵀ f_i
+            R, Px, p = RP[i]
+            Rf = _rot3(R, ff)
+            force[lam][0] = force[lam][0] + _rot3(R, nf) + (_rot3(Px, Rf) if p is None else _cross3(p, Rf))
+            force[lam][1] = force[lam][1] + Rf
+    tau = torch.stack(tau, -1).reshape(*batch, n)
     if armature:
         tau = tau + robot.armature * qdd
     return tau

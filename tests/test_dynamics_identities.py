@@ -96,6 +96,15 @@ ROBOT_NAMES = ("two_link", "puma560", "tree")
 
 
 @functools.lru_cache(maxsize=None)
+
+@pytest.fixture(autouse=True, scope="module", params=["narrow", "wide"])
+def rnea_layout(request):
+    """Every test runs with both RNEA layouts: batch-first (small batches) and component-first
+    (used from ``D._WIDE_BATCH`` samples on); forcing the threshold makes small tests take either."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D, "_WIDE_BATCH", 1 if request.param == "wide" else 10**12)
+        yield request.param
+
 def robot64(name: str):
     if name == "tree":
         r = robot_from_urdf(TREE_URDF, name="tree")

@@ -182,6 +182,15 @@ def _states(twin: Twin, salt: int):
 T = torch.tensor  # float64 from float64 numpy
 
 
+@pytest.fixture(autouse=True, scope="module", params=["narrow", "wide"])
+def rnea_layout(request):
+    """Every test runs with both RNEA layouts: batch-first (small batches) and component-first
+    (used from ``D._WIDE_BATCH`` samples on); forcing the threshold makes small tests take either."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(D, "_WIDE_BATCH", 1 if request.param == "wide" else 10**12)
+        yield request.param
+
+
 # ---------------------------------------------------------------------------------------------
 # Model facts
 # ---------------------------------------------------------------------------------------------

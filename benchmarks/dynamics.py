@@ -172,12 +172,15 @@ class Timer:
     /proc/stat minus this process's, in cores); blocks with more than ``max_foreign`` cores of
     foreign load are set aside and retried (up to ``3 x repeats`` blocks). The statistics use the
     clean blocks when at least half of ``repeats`` are clean, otherwise all blocks, and the result
-    is marked ``contended``. With one thread, the CPU time stays close to the uncontended cost.
+    is marked ``contended``; a contended measurement is retried after a short wait while the run's
+    retry budget lasts. With one thread, the CPU time stays close to the uncontended cost.
     """
 
     def __init__(self, device: str, min_time: float, repeats: int, warmup: int, stat: str = "median",
-                 warm_time: float = 0.0, clock: str = "wall", max_foreign: float = 0.4):
+                 warm_time: float = 0.0, clock: str = "wall", max_foreign: float = 0.4, retry_budget_s: float = 0.0,
+                 retry_wait_s: float = 3.0):
         self.stat, self.warm_time, self.clock, self.max_foreign = stat, warm_time, clock, max_foreign
+        self.retry_budget_s, self.retry_wait_s = retry_budget_s, retry_wait_s
         self.sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
         self.min_time, self.repeats, self.warmup = min_time, repeats, warmup
 
@@ -209,20 +212,29 @@ class Timer:
             if dt >= self.min_time or n >= 1 << 20:
                 break
             n = min(1 << 20, max(2 * n, int(math.ceil(n * 1.2 * self.min_time / max(dt, 1e-9)))))
-        blocks, clean = [], []
-        while len(clean) < self.repeats and len(blocks) < 3 * self.repeats:
-            blk = self.block(call, n)
-            blocks.append(blk)
-            # contaminated: > max_foreign cores on average and more than 2 clock ticks (/proc/stat's resolution)
-            if not (blk[2] > self.max_foreign and blk[2] * blk[0] > 2.5 / _CLK_TCK):  # nan (no /proc/stat) = clean
-                clean.append(blk)
-        contended = len(clean) < max(1, (self.repeats + 1) // 2)
+        attempts = 0
+        while True:
+            t_attempt = time.perf_counter()
+            blocks, clean = [], []
+            while len(clean) < self.repeats and len(blocks) < 3 * self.repeats:
+                blk = self.block(call, n)
+                blocks.append(blk)
+                # contaminated: > max_foreign cores on average and more than 2 clock ticks (/proc/stat's resolution)
+                if not (blk[2] > self.max_foreign and blk[2] * blk[0] > 2.5 / _CLK_TCK):  # nan (no /proc/stat) = clean
+                    clean.append(blk)
+            contended = len(clean) < max(1, (self.repeats + 1) // 2)
+            if not contended or self.retry_budget_s <= 0:
+                break
+            # wait for the other load to pass, then measure again (within a per-run retry budget)
+            time.sleep(min(self.retry_wait_s, self.retry_budget_s))
+            self.retry_budget_s -= self.retry_wait_s + (time.perf_counter() - t_attempt)
+            attempts += 1
         use = blocks if contended else clean
         wall = [w / n for w, _, _ in use]
         cpu = [c / n for _, c, _ in use]
         res = {"wall_median_s": statistics.median(wall), "wall_min_s": min(wall), "wall_max_s": max(wall),
                "cpu_median_s": statistics.median(cpu), "cpu_min_s": min(cpu), "calls_per_block": n, "repeats": self.repeats,
-               "blocks": len(blocks), "clean_blocks": len(clean), "contended": contended,
+               "blocks": len(blocks), "clean_blocks": len(clean), "contended": contended, "retries": attempts,
                "foreign_cores": [round(f, 3) for _, _, f in blocks]}
         res["s"] = res[f"{self.clock}_{self.stat}_s"]
         res["reported"] = f"{self.clock}_{self.stat}"
@@ -554,14 +566,16 @@ def main(argv=None) -> int:
     ap.add_argument("--dtypes", nargs="+", choices=tuple(DTYPES), default=None)
     ap.add_argument("--batches", nargs="+", type=int, default=list(BATCHES))
     ap.add_argument("--compile-budget", type=float, default=None,
-                    help="seconds of compiling to spend, in priority order (default 360, 0 with --quick; inf = all)")
-    ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block (default 0.08, 0.01 quick)")
+                    help="seconds of compiling to spend, in priority order (default 330, 0 with --quick; inf = all)")
+    ap.add_argument("--min-time", type=float, default=None, help="seconds per timed block (default 0.06, 0.01 quick)")
     ap.add_argument("--repeats", type=int, default=None, help="timed blocks per measurement (default 9, 5 quick)")
     ap.add_argument("--stat", choices=("median", "min"), default="median",
                     help="statistic over the repeats used for the table and ratios (JSON keeps both)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="clock for the table and ratios: wall time, or process CPU time (robust on a loaded machine "
                          "with --threads 1; JSON keeps both)")
+    ap.add_argument("--retry-budget", type=float, default=None,
+                    help="seconds per run to spend re-measuring timings disturbed by other processes (default 60, 0 quick)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: leave torch's default)")
     ap.add_argument("--extra-threads", type=int, nargs="*", default=None,
                     help="also time eager mode at the largest batch with these thread counts (default: 1; none with --quick)")
@@ -572,8 +586,10 @@ def main(argv=None) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda but torch.cuda.is_available() is False")
     dtypes = args.dtypes or (["float32"] if args.quick else list(DTYPES))
-    budget = args.compile_budget if args.compile_budget is not None else (0.0 if args.quick else 360.0)
-    min_time = args.min_time or (0.01 if args.quick else 0.08)
+    if args.retry_budget is None:
+        args.retry_budget = 0.0 if args.quick else 60.0
+    budget = args.compile_budget if args.compile_budget is not None else (0.0 if args.quick else 330.0)
+    min_time = args.min_time or (0.01 if args.quick else 0.06)
     repeats = args.repeats or (5 if args.quick else 9)
     out_path = args.out or HERE / "results" / ("dynamics_quick.json" if args.quick else "dynamics.json")
     if not args.warm_cache:
@@ -585,10 +601,10 @@ def main(argv=None) -> int:
     extra_threads = [t for t in (args.extra_threads if args.extra_threads is not None else ([] if args.quick else [1]))
                      if t != threads]
     timer = Timer(args.device, min_time, repeats, warmup=2 if args.quick else 3, stat=args.stat,
-                  warm_time=0.05 if args.quick else 0.25, clock=args.clock)
+                  warm_time=0.05 if args.quick else 0.25, clock=args.clock, retry_budget_s=args.retry_budget)
     t_start = time.perf_counter()
     info = machine_info(args.device)
-    info.update({"clock": args.clock, "stat": args.stat, "quick": args.quick, "min_time_s": min_time, "repeats": repeats, "compile_budget_s": budget})
+    info.update({"retry_budget_s": args.retry_budget, "clock": args.clock, "stat": args.stat, "quick": args.quick, "min_time_s": min_time, "repeats": repeats, "compile_budget_s": budget})
     info["torch_num_threads"] = torch.get_num_threads()
     print(f"torch {info['torch']}  threads {info['torch_num_threads']}  cpu {info['cpu_model']}  device {args.device}  "
           f"load {tuple(round(x, 2) for x in info['loadavg_start'])}", flush=True)

@@ -20,7 +20,15 @@ column-major ``(nq, batch)`` arrays) with 1 and 2 threads at batch 4096. Pinocch
 only; float32 rows are compared against the same float64 Pinocchio numbers.
 
 Timing: warm-up first, then the median over several repeats of a timed block of calls that lasts
-at least ``--min-time`` seconds; ``torch.set_num_threads`` is left at its default.
+at least ``--min-time`` seconds; ``torch.set_num_threads`` is left at its default (``--threads``
+overrides it), and the full run also times eager mode at the largest batch with 1 thread
+(``--extra-threads``). ``pin.*InParallel`` calls ``omp_set_num_threads``, which is torch's thread
+count too, so it is restored after the Pinocchio section.
+
+Shared machines: with other processes on the CPUs, OpenMP timings are inflated many-fold. Each
+timed block records the foreign CPU load (from /proc/stat); blocks with more than 0.4 cores of it
+are retried, rows where most blocks stayed disturbed are flagged ``C`` (``contended``) and should be
+re-measured. With ``--threads 1 --clock cpu`` the numbers stay close to the uncontended ones.
 
 Compiling costs 20-100 s per configuration on a 2-core machine, so the whole compiled matrix
 (96 compiles) takes about an hour. By default the compiled configurations are visited in priority
@@ -483,9 +491,9 @@ def table(rows) -> str:
                       fmt(r.get("vs_pin_per_call"), ".2f"), fmt(r.get("vs_pin_parallel_2t"), ".2f"),
                       fmt(r.get("noise_median_over_min"), ".2f") + ("!" if (r.get("noise_median_over_min") or 0) > 1.5 else " ")
                       + ("C" if r.get("contended") else " "), comp])
-    widths = [max(len(h), *(len(l[i]) for l in lines)) if lines else len(h) for i, h in enumerate(head)]
+    widths = [max(len(h), *(len(line[i]) for line in lines)) if lines else len(h) for i, h in enumerate(head)]
     out = ["  ".join(h.ljust(w) for h, w in zip(head, widths)), "  ".join("-" * w for w in widths)]
-    out += ["  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(l, widths))) for l in lines]
+    out += ["  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))) for line in lines]
     return "\n".join(out)
 
 

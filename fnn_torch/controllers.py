@@ -96,17 +96,17 @@ class PID(Controller):
         self.feedforward, self.integral_limit, self.output_limit = feedforward, float(integral_limit), output_limit
 
     def __call__(self, state, ref, meas):
-        return _pid_law(self, self.kp, self.ki, self.kd, state, ref, meas)
+        return _pid_law(self, self.kp, self.ki, self.kd, state, ref, meas, self.feedforward)
 
 
-def _pid_law(ctrl, kp, ki, kd, state, ref, meas):
+def _pid_law(ctrl, kp, ki, kd, state, ref, meas, feedforward: str):
     """u = u_ff + K_p e + K_i ∫e + K_d ė with anti-windup, shared by PID and TunablePID."""
     (q_d, qd_d, _), (q, qd) = ref, meas
     e, ed = q_d - q, qd_d - qd
     kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (kp, ki, kd))
     integral = state["integral"]
     u = kp * e + ki * integral + kd * ed
-    if ctrl.feedforward == "position":
+    if feedforward == "position":
         u = u + q_d
     high = low = None
     if ctrl.output_limit is not None:
@@ -146,17 +146,13 @@ class TunablePID(nn.Module):
 
     def forward(self, state, ref, meas):
         kp, ki, kd = self.gains
-        return _pid_law(self, kp, ki, kd, state, ref, meas)
+        return _pid_law(self, kp, ki, kd, state, ref, meas, self.feedforward)
 
     def compensate(self, state, e, ed):
         """Feedback part only: K_p e + K_i ∫e + K_d ė (no feed-forward), as FN-GS's ``compensate``."""
         zero = torch.zeros_like(e)
         kp, ki, kd = self.gains
-        saved, self.feedforward = self.feedforward, "none"
-        try:
-            return _pid_law(self, kp, ki, kd, state, (e, ed, zero), (zero, zero))
-        finally:
-            self.feedforward = saved
+        return _pid_law(self, kp, ki, kd, state, (e, ed, zero), (zero, zero), "none")
 
 
 class ComputedTorque(Controller):

@@ -33,7 +33,7 @@ from fnn_torch.config import (ConfigError, build_baseline, build_ffnn, build_fng
 from fnn_torch.evaluation import Scenario, evaluate_scenario, format_table, scenario_reference
 from fnn_torch.plant import randomize_plant
 from fnn_torch.reference import make_reference, time_grid
-from fnn_torch.rollout import simulate
+from fnn_torch.rollout import simulate, worth_compiling
 from fnn_torch.serialization import controller_from_dict, controller_to_dict
 from fnn_torch.training import ClosedLoopTrainer, ffnn_targets, fit_ffnn
 
@@ -90,8 +90,12 @@ def train(config: dict, run_dir: Path) -> float:
     uses_ffnn, stage2 = main_controller_needs(ctrl_cfg["name"])
     main_file = {"fnn": "fngs", "ffnn_pid": "ffnn_pid", "pid": "pid"}.get(ctrl_cfg["name"])  # checkpoint of the stage-2 part
     randomization = build_randomization(task["randomization"])
+    budget = T["memory_budget_gb"]
+    steps = round(task["horizon"] / control_dt) + 1  # control instants per stage-2 rollout
     rollout = {"dt": dt, "control_dt": control_dt, "integrator": T["integrator"],
-               "truncate_every": T["truncate_every"], "checkpoint_every": T["checkpoint_every"]}
+               "truncate_every": T["truncate_every"], "checkpoint_every": T["checkpoint_every"],
+               "memory_budget": None if budget is None else budget * 2**30,
+               "compile": worth_compiling(T["compile"], device, steps * max(T["fngs"]["epochs"], T["pid"]["epochs"]))}
     n_ffnn = T["ffnn"]["iterations"] if uses_ffnn else 0
     n_main = T["fngs"]["epochs"] if stage2 == "fngs" else T["pid"]["epochs"] if stage2 else 0
     tune_baseline = stage2 != "pid" or uses_ffnn  # the plain PID baseline, unless it is the main controller
@@ -170,7 +174,7 @@ def train(config: dict, run_dir: Path) -> float:
                                                        decoupling=False)
     eval_scenario = Scenario(**{**scenario.__dict__, "horizon": T["eval_horizon"]})
     result = evaluate_scenario(eval_scenario, plant, controllers, dt=T["eval_dt"], control_dt=control_dt,
-                               integrator=T["eval_integrator"])
+                               integrator=T["eval_integrator"], compile=T["compile"])
     table = format_table(result)
     print(table)
     (run_dir / "eval.md").write_text(table + "\n")

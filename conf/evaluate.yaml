@@ -11,6 +11,7 @@ dtype: float64          # float32 or float64
 horizon: null           # s, overrides every scenario's horizon (null: the scenario's own)
 dt: null                # s, integration step (null: the run's trainer.eval_dt)
 integrator: null        # semi_implicit, rk4 or euler (null: the run's trainer.eval_integrator)
+compile: null           # torch.compile the closed loop: true, false, auto (null: the run's trainer.compile)
 
 hydra:
   run:

@@ -7,6 +7,7 @@ the builders then turn sections into robots, plants, references and controllers.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -56,7 +57,7 @@ SCHEMA: dict[str, Any] = {
                 "integrator": str, "truncate_every": (int, type(None)), "checkpoint_every": (int, type(None)),
                 "save_every": int, "val_every": int, "histograms_every": int, "figures_every": int,
                 "val_horizon": NUM, "eval_horizon": NUM, "eval_dt": NUM, "eval_integrator": str, "stop_after": (int, type(None)),
-                "progress": bool},
+                "progress": bool, "compile": (bool, str), "memory_budget_gb": OPT_NUM},
     "scenario": {"name": str, "robot": (str, list, type(None)), "reference": _REF, "horizon": NUM, "payload": NUM, "step": bool, "coupling": bool,
                  "grid": (dict, type(None))},
 }
@@ -119,6 +120,13 @@ def validate(cfg: dict, sections=None) -> dict:
         if name not in cfg:
             raise ConfigError(f"config key {name} is missing")
         _check(cfg[name], SCHEMA[name], name)
+    trainer = cfg.get("trainer") if (sections is None or "trainer" in sections) else None
+    if trainer is not None:
+        if trainer.get("compile", False) not in (True, False, "auto"):
+            raise ConfigError(f"config key trainer.compile is {trainer['compile']!r}; choose true, false or auto")
+        budget = trainer.get("memory_budget_gb")
+        if budget is not None and not (budget > 0 and math.isfinite(budget)):
+            raise ConfigError(f"config key trainer.memory_budget_gb is {budget!r}; give a positive number of GiB or null")
     if "controller" in cfg:
         name = cfg["controller"].get("name")
         if name not in CONTROLLER_SCHEMA:

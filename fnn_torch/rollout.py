@@ -3,26 +3,37 @@
 The only module that sees both the plant side and the controller side (SPEC §2). At each
 control instant t_k = k T_c the sensor measures the plant, the controller computes u_k from the
 measurement and the reference sample k, and u_k is held for the ``T_c / h`` integration steps
-of the interval (ZOH). Everything is differentiable w.r.t. controller parameters, plant
-parameters and initial state; ``truncate_every`` (truncated BPTT) and ``checkpoint_every``
-(gradient checkpointing per segment) bound the memory of long horizons.
+of the interval (ZOH).
+
+One pure function does that: :func:`control_step` (MJX's ``step(model, data)``). :func:`simulate`
+is input checks plus a loop over segments of it; a segment is run as chunks of ``K`` steps
+(:func:`run_steps`), each chunk either eager or compiled once per structure and shape with
+``torch.compile`` (``compile=True``). Everything is differentiable w.r.t. controller
+parameters, plant parameters and initial state; ``truncate_every`` (truncated BPTT),
+``checkpoint_every`` (gradient checkpointing per segment) and ``memory_budget`` (which picks the
+checkpoint segment) bound the memory of long horizons.
 
 Shapes: trajectories are time-first, (T, B, n), with T the number of control instants.
+Timing: :class:`Timing` holds the integration step and the control period, validated once.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from .integrators import get_integrator
+from .integrators import INTEGRATORS, get_integrator
 from .plant import Plant
 from .reference import Reference
 
-__all__ = ["Trajectory", "simulate", "SimulationError"]
+__all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
+           "SimulationError", "COMPILE_OPTIONS", "worth_compiling", "estimate_step_memory", "choose_checkpoint_every"]
 
 
 class SimulationError(FloatingPointError):
@@ -55,11 +66,231 @@ class Trajectory:
         return Trajectory(**out, info={k: v.detach() for k, v in self.info.items()})
 
 
-def _flatten(state: dict[str, torch.Tensor]) -> tuple[list[str], list[torch.Tensor]]:
-    keys = sorted(state)
-    return keys, [state[k] for k in keys]
+# ---------------------------------------------------------------------------------------------
+# Timing, state, inputs
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Timing:
+    """Integration step ``dt`` and control period ``control_dt`` (s); the period is a whole multiple of the step."""
+
+    dt: float = 1e-3  # s, integration step
+    control_dt: float = 2e-3  # s, control period (zero-order hold)
+
+    def __post_init__(self):
+        if not (isinstance(self.dt, (int, float)) and self.dt > 0 and math.isfinite(self.dt)):
+            raise ValueError(f"integration step dt must be a positive number of seconds, got {self.dt}")
+        if not (isinstance(self.control_dt, (int, float)) and self.control_dt > 0 and math.isfinite(self.control_dt)):
+            raise ValueError(f"control period control_dt must be a positive number of seconds, got {self.control_dt}")
+        ratio = self.control_dt / self.dt
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"control period {self.control_dt} s is not a whole multiple of the integration step {self.dt} s")
+        object.__setattr__(self, "dt", float(self.dt))
+        object.__setattr__(self, "control_dt", float(self.control_dt))
+
+    @property
+    def substeps(self) -> int:
+        """Integration steps per control period."""
+        return round(self.control_dt / self.dt)
 
 
+class LoopState(NamedTuple):
+    """Closed-loop state between control instants."""
+
+    q: torch.Tensor  # (B, n) true joint positions
+    qd: torch.Tensor  # (B, n)
+    controller: dict[str, torch.Tensor]  # the controller's own state (integrals)
+    encoder: torch.Tensor | None = None  # (B, n) motor-side position behind the backlash play, if any
+
+
+class StepInputs(NamedTuple):
+    """One control interval's inputs (or K of them, stacked on a leading time axis)."""
+
+    ref: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # (q_d, q̇_d, q̈_d), each (B, n)
+    noise_q: torch.Tensor | None = None  # (B, n) position-sensor noise sample, rad
+    noise_qd: torch.Tensor | None = None  # (B, n) velocity-sensor noise sample, rad/s
+    disturbance: torch.Tensor | None = None  # (substeps, B, n) T_d at each integration step, N m
+
+    def at(self, k: int) -> "StepInputs":
+        """Interval k of stacked inputs."""
+        pick = lambda x: None if x is None else x[k]  # noqa: E731
+        return StepInputs(tuple(r[k] for r in self.ref), pick(self.noise_q), pick(self.noise_qd), pick(self.disturbance))
+
+
+class Record(NamedTuple):
+    """What a control step records, at the start of its interval ((B, n) each; stacked: (K, B, n))."""
+
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
+    u: torch.Tensor
+    tau: torch.Tensor
+    q_meas: torch.Tensor
+    info: dict[str, torch.Tensor]
+
+
+# ---------------------------------------------------------------------------------------------
+# The step
+# ---------------------------------------------------------------------------------------------
+def control_step(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
+                 integrator: str = "rk4", friction=None) -> tuple[LoopState, Record]:
+    """One control interval: measure, control, then hold u for ``timing.substeps`` integration steps.
+
+    Pure (no side effects, no checks): ``simulate``, the compiled chunks and the benchmarks all
+    run this function. ``friction`` is ``plant.friction_params()``, hoisted by the caller.
+    """
+    step = INTEGRATORS[integrator]
+    friction = plant.friction_params() if friction is None else friction
+    q, qd = state.q, state.qd
+    q_m, qd_m, encoder = plant.measure(q, qd, inputs.noise_q, inputs.noise_qd, state.encoder)
+    u, cstate, info = controller(state.controller, inputs.ref, (q_m, qd_m))
+    qdd_k = tau_k = None
+    for s in range(timing.substeps):
+        td = None if inputs.disturbance is None else inputs.disturbance[s]
+        f = lambda q_, qd_: plant.acceleration(q_, qd_, u, td, friction)  # noqa: E731
+        q_next, qd_next, qdd_s, tau_s = step(f, q if s == 0 else q_next, qd if s == 0 else qd_next, timing.dt)
+        if s == 0:
+            qdd_k, tau_k = qdd_s, tau_s
+    return LoopState(q_next, qd_next, cstate, encoder), Record(q, qd, qdd_k, u, tau_k, q_m, info)
+
+
+def run_steps(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing, integrator: str = "rk4",
+              friction=None) -> tuple[LoopState, Record]:
+    """``K = len(inputs.ref[0])`` control steps in a row; records stacked (K, B, n). The compiled unit."""
+    records = []
+    for k in range(inputs.ref[0].shape[0]):
+        state, rec = control_step(plant, controller, state, inputs.at(k), timing, integrator, friction)
+        records.append(rec)
+    return state, _stack(records)
+
+
+def _stack(records: list[Record]) -> Record:
+    info = {key: torch.stack([r.info[key] for r in records]) for key in records[0].info}
+    return Record(*(torch.stack([r[i] for r in records]) for i in range(6)), info)
+
+
+def _cat(records: list[Record]) -> Record:
+    if len(records) == 1:
+        return records[0]
+    info = {key: torch.cat([r.info[key] for r in records]) for key in records[0].info}
+    return Record(*(torch.cat([r[i] for r in records]) for i in range(6)), info)
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled chunks
+# ---------------------------------------------------------------------------------------------
+# How chunks are compiled, measured on the 2-core CPU (benchmarks/rollout.py, README): inductor
+# with its C++ wrapper on the CPU (half the run time of the Python wrapper), static shapes (one
+# graph per batch shape and chunk length), and a persistent on-disk cache, so a second process
+# re-traces but does not re-compile.
+COMPILE_OPTIONS = {
+    "backend": "inductor",
+    "chunk": 4,  # control steps per compiled chunk (K)
+    "cpp_wrapper_on_cpu": True,
+    "recompile_limit": 64,  # one graph per controller type x plant structure x shape
+    "auto_min_steps": 10_000,  # compile="auto" on the CPU: compile from this many control steps of one structure
+}
+COMPILE_MODES = (True, False, "auto")
+_COMPILED: dict = {}  # (device type, backend) -> compiled run_steps
+_COMPILE_FAILED: set = set()  # structures whose compilation failed once (eager from then on)
+
+
+def worth_compiling(compile, device, control_steps: int) -> bool:
+    """Resolve ``compile`` (True, False or "auto") for ``control_steps`` steps of one structure on ``device``.
+
+    "auto" compiles on CUDA (per-kernel launch cost dominates eager) and, on the CPU, when the
+    steps outweigh a cold compile: ``COMPILE_OPTIONS["auto_min_steps"]`` (measured, README).
+    """
+    if compile not in COMPILE_MODES:
+        raise ValueError(f"compile must be true, false or 'auto', got {compile!r}")
+    if compile != "auto":
+        return bool(compile)
+    return torch.device(device).type == "cuda" or control_steps >= int(COMPILE_OPTIONS["auto_min_steps"])
+
+
+def default_cache_dir() -> str:
+    """Where inductor keeps compiled kernels between processes: $TORCHINDUCTOR_CACHE_DIR, else ~/.cache/fnn_torch/inductor."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "fnn_torch", "inductor")
+
+
+def _compiled_run_steps(device: torch.device):
+    key = (device.type, str(COMPILE_OPTIONS["backend"]))
+    if key not in _COMPILED:
+        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
+        import torch._dynamo
+
+        limit = int(COMPILE_OPTIONS["recompile_limit"])
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, limit)
+        torch._dynamo.config.accumulated_recompile_limit = max(torch._dynamo.config.accumulated_recompile_limit, 4 * limit)
+        backend = COMPILE_OPTIONS["backend"]
+        options = None
+        if backend == "inductor" and device.type == "cpu" and COMPILE_OPTIONS["cpp_wrapper_on_cpu"]:
+            options = {"cpp_wrapper": True}
+        _COMPILED[key] = torch.compile(run_steps, backend=backend, fullgraph=True, dynamic=False, options=options)
+    return _COMPILED[key]
+
+
+def _structure(plant: Plant, controller, state: LoopState, integrator: str, K: int) -> tuple:
+    q = state.q
+    return (type(controller).__name__, plant.robot.name, plant.mode, plant.friction, integrator, K, tuple(q.shape),
+            q.dtype, q.device.type, torch.is_grad_enabled())
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory
+# ---------------------------------------------------------------------------------------------
+def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
+                         integrator: str = "rk4", friction=None) -> int:
+    """Bytes the autograd graph keeps per control step (saved tensors of one eager step, storages counted once)."""
+    seen: dict[tuple, int] = {}
+
+    def pack(t):
+        if isinstance(t, torch.Tensor):
+            s = t.untyped_storage()
+            seen[(s.data_ptr(), t.device.type)] = max(seen.get((s.data_ptr(), t.device.type), 0), s.nbytes())
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        control_step(plant, controller, state, inputs, timing, integrator, friction)
+    return sum(seen.values())
+
+
+def choose_checkpoint_every(T: int, step_bytes: int, state_bytes: int, record_bytes: int, budget: int) -> int | None:
+    """The longest checkpoint segment (control steps) whose backward fits ``budget`` bytes; None = no checkpointing.
+
+    Peak ≈ records (T · record_bytes, kept either way) + segment boundaries (T / K · state_bytes) + one
+    segment's graph, recomputed in the backward (K · step_bytes).
+    """
+    fixed = T * record_bytes
+    if fixed + T * step_bytes <= budget:
+        return None
+    best = None
+    for K in range(1, T + 1):
+        if fixed + math.ceil(T / K) * state_bytes + K * step_bytes <= budget:
+            best = K
+        elif best is not None:
+            break
+    if best is None:
+        need = fixed + math.ceil(T ** 0.5) * (state_bytes + step_bytes)
+        raise ValueError(f"memory_budget = {budget / 2**20:.0f} MiB cannot hold this rollout's backward (about "
+                         f"{need / 2**20:.0f} MiB at best: {T} steps x {record_bytes} B of records plus checkpoints); "
+                         "raise it, shorten the horizon or use truncate_every")
+    return best
+
+
+def _nbytes(x) -> int:
+    if isinstance(x, torch.Tensor):
+        return x.numel() * x.element_size()
+    if isinstance(x, dict):
+        return sum(_nbytes(v) for v in x.values())
+    if isinstance(x, (tuple, list)):
+        return sum(_nbytes(v) for v in x)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# simulate
+# ---------------------------------------------------------------------------------------------
 def simulate(
     plant: Plant,
     controller,
@@ -72,6 +303,9 @@ def simulate(
     qd0: torch.Tensor | None = None,
     truncate_every: int | None = None,
     checkpoint_every: int | None = None,
+    memory_budget: float | None = None,
+    compile: bool | str = False,
+    chunk: int | None = None,
     seed: int = 0,
     check_finite: bool = True,
 ) -> Trajectory:
@@ -82,9 +316,15 @@ def simulate(
     step ``dt`` (default 1 ms). ``q0``/``qd0`` (B, n) default to the reference's first sample.
     ``truncate_every=K`` detaches the state every K control steps (truncated BPTT);
     ``checkpoint_every=K`` recomputes each K-step segment in the backward pass instead of
-    storing it. ``seed`` draws the sensor noise.
+    storing it; ``memory_budget`` (bytes) picks ``checkpoint_every`` so the backward fits
+    (when grad is enabled and no ``checkpoint_every`` is given). ``compile=True`` runs chunks of
+    ``chunk`` control steps (default ``COMPILE_OPTIONS["chunk"]``) through ``torch.compile``
+    (eager fallback with a warning if compilation fails); ``"auto"`` decides by
+    :func:`worth_compiling` for this rollout's length. ``seed`` draws the sensor noise.
     """
-    step = get_integrator(integrator)
+    get_integrator(integrator)
+    if compile not in COMPILE_MODES:
+        raise ValueError(f"compile must be true, false or 'auto', got {compile!r}")
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.reference.Reference, got {type(reference).__name__}")
     robot = plant.robot
@@ -93,22 +333,21 @@ def simulate(
         raise ValueError(f"reference has {n} joints but the plant {robot.name!r} has {plant.dof}")
     if getattr(controller, "dof", n) != n:
         raise ValueError(f"controller has {controller.dof} joints but the plant {robot.name!r} has {n}")
-    ref_dt = reference.dt if T > 1 else (control_dt or 2e-3)
-    control_dt = ref_dt if control_dt is None else control_dt
-    if not (dt > 0 and math.isfinite(dt)):
+    if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
         raise ValueError(f"integration step dt must be a positive number of seconds, got {dt}")
+    ref_dt = reference.dt if T > 1 else (control_dt or getattr(controller, "dt", 2e-3))
+    control_dt = ref_dt if control_dt is None else control_dt
     if abs(control_dt - ref_dt) > 1e-9 * max(1.0, ref_dt):
         raise ValueError(f"control_dt = {control_dt} s but the reference is sampled every {ref_dt} s; sample the reference at the control period")
-    ratio = control_dt / dt
-    substeps = round(ratio)
-    if substeps < 1 or abs(ratio - substeps) > 1e-6:
-        raise ValueError(f"control period {control_dt} s is not a whole multiple of the integration step {dt} s")
-    ctrl_dt = getattr(controller, "dt", control_dt)
-    if abs(ctrl_dt - control_dt) > 1e-9:
-        raise ValueError(f"controller integrates with dt = {ctrl_dt} s but the control period is {control_dt} s")
-    for name, k in (("truncate_every", truncate_every), ("checkpoint_every", checkpoint_every)):
-        if k is not None and (not isinstance(k, int) or k < 1):
+    timing = Timing(dt, control_dt)
+    ctrl_dt = getattr(controller, "dt", timing.control_dt)
+    if abs(ctrl_dt - timing.control_dt) > 1e-9:
+        raise ValueError(f"controller integrates with dt = {ctrl_dt} s but the control period is {timing.control_dt} s")
+    for name, k in (("truncate_every", truncate_every), ("checkpoint_every", checkpoint_every), ("chunk", chunk)):
+        if k is not None and (not isinstance(k, int) or isinstance(k, bool) or k < 1):
             raise ValueError(f"{name} must be a positive integer number of control steps or None, got {k!r}")
+    if memory_budget is not None and not (memory_budget > 0 and math.isfinite(memory_budget)):
+        raise ValueError(f"memory_budget must be a positive number of bytes or None, got {memory_budget!r}")
     plant_batch = plant.batch_shape
     if plant_batch not in ((), (B,), (1,)):
         raise ValueError(f"plant batch shape {tuple(plant_batch)} does not match the reference batch ({B},)")
@@ -121,112 +360,143 @@ def simulate(
     for name, x in (("q0", q), ("qd0", qd)):
         if x.shape != (B, n):
             raise ValueError(f"{name} must have shape ({B}, {n}), got {tuple(x.shape)}")
-    q = q.to(dtype)
-    qd = qd.to(dtype)
 
     # Everything random or time-varying is drawn up front: reproducible, and checkpoint-safe.
     gen = torch.Generator().manual_seed(int(seed))
-    noise_q = (torch.randn(T, B, n, generator=gen, dtype=torch.float64) * plant.sensor_noise).to(dtype=dtype, device=device) if plant.sensor_noise > 0 else None
-    noise_qd = (torch.randn(T, B, n, generator=gen, dtype=torch.float64) * plant.velocity_noise).to(dtype=dtype, device=device) if plant.velocity_noise > 0 else None
+    noise = lambda std: (torch.randn(T, B, n, generator=gen, dtype=torch.float64) * std).to(dtype=dtype, device=device)  # noqa: E731
+    noise_q = noise(plant.sensor_noise) if plant.sensor_noise > 0 else None
+    noise_qd = noise(plant.velocity_noise) if plant.velocity_noise > 0 else None
+    disturbance = None
     if plant.disturbance is not None:
-        t_fine = torch.arange(T * substeps, dtype=dtype, device=device) * dt
-        disturbance = plant.disturbance.sample(t_fine, B, n).to(dtype=dtype, device=device)  # (T*substeps, B, n)
-    else:
-        disturbance = None
+        t_fine = torch.arange(T * timing.substeps, dtype=dtype, device=device) * timing.dt
+        disturbance = plant.disturbance.sample(t_fine, B, n).to(dtype=dtype, device=device)
+        disturbance = disturbance.reshape(T, timing.substeps, B, n)  # (T, substeps, B, n), held per integration step
+    inputs = StepInputs((reference.q, reference.qd, reference.qdd), noise_q, noise_qd, disturbance)
     friction = plant.friction_params()
+    state = LoopState(q.to(dtype), qd.to(dtype), controller.init_state((B,), dtype=dtype, device=device),
+                      q.to(dtype) if plant.backlash > 0 else None)
 
-    cstate = controller.init_state((B,), dtype=dtype, device=device)
-    keys, cvals = _flatten(cstate)
-    encoder = q if plant.backlash > 0 else None
+    if memory_budget is not None and checkpoint_every is None and torch.is_grad_enabled():
+        step_bytes = estimate_step_memory(plant, controller, state, inputs.at(0), timing, integrator, friction)
+        _, rec = control_step(plant, controller, state, inputs.at(0), timing, integrator, friction)
+        seg = truncate_every or T
+        checkpoint_every = choose_checkpoint_every(seg, step_bytes, _nbytes(state), _nbytes(rec), int(memory_budget))
 
-    def control_step(k, q, qd, cvals, encoder):
-        q_m, qd_m, encoder = plant.measure(q, qd, None if noise_q is None else noise_q[k],
-                                           None if noise_qd is None else noise_qd[k], encoder)
-        ref = (reference.q[k], reference.qd[k], reference.qdd[k])
-        u, new_state, info = controller(dict(zip(keys, cvals)), ref, (q_m, qd_m))
-        q_k, qd_k = q, qd
-        qdd_k = tau_k = None
-        for s in range(substeps):
-            td = None if disturbance is None else disturbance[k * substeps + s]
-            f = lambda q_, qd_: plant.acceleration(q_, qd_, u, td, friction)  # noqa: E731
-            q, qd, qdd_s, tau_s = step(f, q, qd, dt)
-            if s == 0:
-                qdd_k, tau_k = qdd_s, tau_s
-        _, new_vals = _flatten(new_state)
-        record = (q_k, qd_k, qdd_k, u, tau_k, q_m, info)
-        return q, qd, new_vals, encoder, record
-
-    def segment(k0, k1, q, qd, cvals, encoder):
-        records = []
-        for k in range(k0, k1):
-            q, qd, cvals, encoder, rec = control_step(k, q, qd, cvals, encoder)
-            if check_finite:
-                _check_finite(q, qd, k, reference.t)
-            records.append(rec)
-        return q, qd, cvals, encoder, records
-
+    compile = worth_compiling(compile, device, T)
+    runner = _Runner(plant, controller, timing, integrator, friction, compile, chunk or int(COMPILE_OPTIONS["chunk"]))
     records = []
-    seg = checkpoint_every or T
     k = 0
     while k < T:
-        k1 = min(T, k + seg)
+        k1 = T if checkpoint_every is None else min(T, k + checkpoint_every)
         if truncate_every is not None:
             k1 = min(k1, (k // truncate_every + 1) * truncate_every)
+        seg_inputs = _slice(inputs, k, k1)
         if checkpoint_every is not None and torch.is_grad_enabled():
-            q, qd, cvals, encoder, recs = _checkpointed_segment(segment, k, k1, q, qd, cvals, encoder)
+            state, rec = _checkpointed(runner, state, seg_inputs)
         else:
-            q, qd, cvals, encoder, recs = segment(k, k1, q, qd, cvals, encoder)
-        records.extend(recs)
+            state, rec = runner(state, seg_inputs)
+        if check_finite:
+            _check_finite(rec.q, state, k, reference.t)
+        records.append(rec)
         k = k1
         if truncate_every is not None and k % truncate_every == 0:
-            q, qd = q.detach(), qd.detach()
-            cvals = [v.detach() for v in cvals]
-            encoder = None if encoder is None else encoder.detach()
+            state = _detach(state)
 
-    stack = lambda i: torch.stack([r[i] for r in records])  # noqa: E731
-    info_keys = records[0][6].keys()
-    return Trajectory(
-        t=reference.t, q=stack(0), qd=stack(1), qdd=stack(2), q_ref=reference.q, qd_ref=reference.qd,
-        qdd_ref=reference.qdd, u=stack(3), tau=stack(4), q_meas=stack(5),
-        info={key: torch.stack([r[6][key] for r in records]) for key in info_keys},
-    )
+    rec = _cat(records)
+    return Trajectory(t=reference.t, q=rec.q, qd=rec.qd, qdd=rec.qdd, q_ref=reference.q, qd_ref=reference.qd,
+                      qdd_ref=reference.qdd, u=rec.u, tau=rec.tau, q_meas=rec.q_meas, info=rec.info)
 
 
-def _checkpointed_segment(segment, k0, k1, q, qd, cvals, encoder):
-    """Run ``segment`` under activation checkpointing; records are returned as flat tensors."""
-    n_c = len(cvals)
+class _Runner:
+    """Runs a segment as chunks of K control steps, compiled (``compile=True``) or eager; the remainder eager."""
+
+    def __init__(self, plant, controller, timing, integrator, friction, compile: bool, chunk: int):
+        self.plant, self.controller, self.timing, self.integrator, self.friction = plant, controller, timing, integrator, friction
+        self.compile, self.chunk = compile, chunk
+
+    def eager(self, state, inputs):
+        return run_steps(self.plant, self.controller, state, inputs, self.timing, self.integrator, self.friction)
+
+    def compiled(self, state, inputs):
+        key = _structure(self.plant, self.controller, state, self.integrator, inputs.ref[0].shape[0])
+        if key not in _COMPILE_FAILED:
+            fn = _compiled_run_steps(state.q.device)
+            try:
+                return fn(self.plant, self.controller, state, inputs, self.timing, self.integrator, self.friction)
+            except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to the same eager code
+                _COMPILE_FAILED.add(key)
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                warnings.warn(f"torch.compile failed for {key[0]} on {key[1]} ({type(exc).__name__}: {first[:200]}); "
+                              "running this rollout eagerly", RuntimeWarning, stacklevel=4)
+        return self.eager(state, inputs)
+
+    def __call__(self, state: LoopState, inputs: StepInputs) -> tuple[LoopState, Record]:
+        T = inputs.ref[0].shape[0]
+        if not self.compile or T < self.chunk:
+            return self.eager(state, inputs)
+        records, k = [], 0
+        if torch.is_grad_enabled() and not state.q.requires_grad:
+            # The first chunk from a constant initial state runs eagerly: every compiled chunk then sees a
+            # state that requires grad, so training compiles one graph instead of two.
+            state, rec = self.eager(state, _slice(inputs, 0, self.chunk))
+            records.append(rec)
+            k = self.chunk
+        while k + self.chunk <= T:
+            state, rec = self.compiled(state, _slice(inputs, k, k + self.chunk))
+            records.append(rec)
+            k += self.chunk
+        if k < T:
+            state, rec = self.eager(state, _slice(inputs, k, T))
+            records.append(rec)
+        return state, _cat(records)
+
+
+def _slice(inputs: StepInputs, k0: int, k1: int) -> StepInputs:
+    cut = lambda x: None if x is None else x[k0:k1]  # noqa: E731
+    return StepInputs(tuple(r[k0:k1] for r in inputs.ref), cut(inputs.noise_q), cut(inputs.noise_qd), cut(inputs.disturbance))
+
+
+def _detach(state: LoopState) -> LoopState:
+    return LoopState(state.q.detach(), state.qd.detach(), {k: v.detach() for k, v in state.controller.items()},
+                     None if state.encoder is None else state.encoder.detach())
+
+
+def _checkpointed(runner: _Runner, state: LoopState, inputs: StepInputs) -> tuple[LoopState, Record]:
+    """Run a segment under activation checkpointing (recomputed in the backward pass)."""
+    keys = sorted(state.controller)
+    has_encoder = state.encoder is not None
     info_keys: list[str] = []
 
     def run(q, qd, *rest):
-        cv, enc = list(rest[:n_c]), (rest[n_c] if encoder is not None else None)
-        q, qd, cv, enc, recs = segment(k0, k1, q, qd, cv, enc)
-        info_keys[:] = sorted(recs[0][6])
-        flat = [torch.stack([r[i] for r in recs]) for i in range(6)]
-        flat += [torch.stack([r[6][key] for r in recs]) for key in info_keys]
-        return (q, qd, *cv, *([enc] if enc is not None else []), *flat)
+        cv = dict(zip(keys, rest[:len(keys)]))
+        enc = rest[len(keys)] if has_encoder else None
+        new, rec = runner(LoopState(q, qd, cv, enc), inputs)
+        info_keys[:] = sorted(rec.info)
+        return (new.q, new.qd, *(new.controller[k] for k in keys), *([new.encoder] if has_encoder else []),
+                *rec[:6], *(rec.info[k] for k in info_keys))
 
-    args = (q, qd, *cvals, *([encoder] if encoder is not None else []))
+    args = (state.q, state.qd, *(state.controller[k] for k in keys), *([state.encoder] if has_encoder else []))
     out = checkpoint(run, *args, use_reentrant=False)
-    q, qd = out[0], out[1]
-    cvals = list(out[2:2 + n_c])
-    pos = 2 + n_c
-    if encoder is not None:
+    pos = 2 + len(keys)
+    encoder = None
+    if has_encoder:
         encoder, pos = out[pos], pos + 1
-    flat = out[pos:]
-    recs = []
-    for j in range(k1 - k0):
-        info = {key: flat[6 + i][j] for i, key in enumerate(info_keys)}
-        recs.append(tuple(flat[i][j] for i in range(6)) + (info,))
-    return q, qd, cvals, encoder, recs
+    new = LoopState(out[0], out[1], dict(zip(keys, out[2:2 + len(keys)])), encoder)
+    rec = Record(*out[pos:pos + 6], dict(zip(info_keys, out[pos + 6:])))
+    return new, rec
 
 
-def _check_finite(q, qd, k, t):
-    if bool(torch.isfinite(q).all() & torch.isfinite(qd).all()):
+def _check_finite(q_start: torch.Tensor, final: LoopState, k0: int, t: torch.Tensor) -> None:
+    """Raise SimulationError naming the first control step after which the state was non-finite."""
+    q_next = torch.cat([q_start[1:], final.q.unsqueeze(0)])  # (K, B, n): the state after each step
+    if bool(torch.isfinite(q_next).all() & torch.isfinite(final.qd).all()):
         return
-    bad = ~(torch.isfinite(q).all(-1) & torch.isfinite(qd).all(-1))
-    b = int(bad.reshape(-1).nonzero()[0])
+    bad = ~torch.isfinite(q_next).all(-1)  # (K, B)
+    bad[-1] |= ~torch.isfinite(final.qd).all(-1)
+    j = int(bad.any(-1).nonzero()[0])
+    b = int(bad[j].nonzero()[0])
+    k = k0 + j
     raise SimulationError(
         f"plant state became non-finite during control step {k} (t = {float(t[k]):.4f} s), batch element {b}: "
-        f"q = {q.reshape(-1, q.shape[-1])[b].tolist()}, qd = {qd.reshape(-1, qd.shape[-1])[b].tolist()}; "
-        "the controller output or the integration step is likely too large"
+        f"q = {q_next[j, b].tolist()}; the controller output or the integration step is likely too large"
     )

@@ -11,6 +11,8 @@ trainer:
   integrator: semi_implicit  # training integrator
   truncate_every: null    # control steps between detaches
   checkpoint_every: 25    # control steps per checkpointed segment
+  memory_budget_gb: 2.0   # GiB bound on a stage-2 backward
+  compile: false          # eager: a smoke run is shorter than a compile
   save_every: 1           # epochs between last.pt writes
   val_every: 2            # epochs between validation rollouts
   histograms_every: 2     # epochs between histograms

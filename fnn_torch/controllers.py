@@ -43,11 +43,10 @@ def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
 def integrate_error(integral, e, dt: float, limit: float, saturated_high=None, saturated_low=None):
     """Anti-windup integral: ``∫e ← clamp(∫e + e dt, ±limit)``, frozen while the output is saturated
     in the direction the error would push it (conditional integration)."""
-    step = e * dt
     if saturated_high is not None:
         frozen = (saturated_high & (e > 0)) | (saturated_low & (e < 0))
-        step = torch.where(frozen, torch.zeros_like(step), step)
-    new = integral + step
+        e = torch.where(frozen, torch.zeros_like(e), e)
+    new = torch.add(integral, e, alpha=dt)  # ∫e + e dt
     return torch.clamp(new, -limit, limit) if math.isfinite(limit) else new
 
 
@@ -105,7 +104,7 @@ def _pid_law(ctrl, kp, ki, kd, state, ref, meas, feedforward: str):
     e, ed = q_d - q, qd_d - qd
     kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (kp, ki, kd))
     integral = state["integral"]
-    u = kp * e + ki * integral + kd * ed
+    u = torch.addcmul(torch.addcmul(kp * e, ki, integral), kd, ed)
     if feedforward == "position":
         u = u + q_d
     high = low = None

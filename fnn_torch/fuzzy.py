@@ -168,10 +168,12 @@ class FNGS(nn.Module):
         log μ_i = log A_i1 + log A_i2 — the same numbers, without underflow for large errors.
         """
         logA = self.log_memberships(e_p, e_v)
-        log_mu = (logA[..., 0, :, None] + logA[..., 1, None, :]).flatten(-2)
-        # softmax written out: torch.softmax's threaded kernel costs milliseconds on (B, n, 9) inputs
-        mu = torch.exp(log_mu - log_mu.detach().amax(-1, keepdim=True))
-        return mu / mu.sum(-1, keepdim=True)
+        # The rules are the product grid of the two inputs' sets, so the normalisation factorises:
+        # μ̄_(i1,i2) = Ā_i1(e_p) Ā_i2(e_v) with Ā = A / Σ_sets A per input (a softmax of log A each,
+        # shifted by its own max: no underflow, and three-element sums instead of nine).
+        A = torch.exp(logA - logA.detach().amax(-1, keepdim=True))
+        A_p, A_v = (A / A.sum(-1, keepdim=True)).unbind(-2)  # (..., n, 3) each
+        return (A_p.unsqueeze(-1) * A_v.unsqueeze(-2)).flatten(-2)
 
     def scheduled_gains(self, e_p: torch.Tensor, e_v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(K_p, K_i, K_v, μ̄): eq. 30's equivalent gains, each (..., n), and the strengths (..., n, 9)."""
@@ -187,7 +189,7 @@ class FNGS(nn.Module):
         """Layer D: u_FN (..., n), the new state and info, from the errors directly."""
         integral = state["integral"]
         Kp, Ki, Kv, mu_bar = self.scheduled_gains(e_p, e_v)
-        u = Kp * e_p + Ki * integral + Kv * e_v  # = Σ μ̄_i f_i, eq. 26
+        u = torch.addcmul(torch.addcmul(Kp * e_p, Ki, integral), Kv, e_v)  # = Σ μ̄_i f_i, eq. 26
         high = low = None
         if self.output_limit is not None:
             high, low = u >= self.output_limit, u <= -self.output_limit

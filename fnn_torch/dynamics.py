@@ -10,7 +10,8 @@ Conventions
 -----------
 * Spatial vectors are angular-first, ``(ω, v)`` for motion and ``(n, f)`` for force, in the
   coordinates of the body they belong to; ``v`` is the velocity of the body-fixed point at the
-  body frame's origin. The recursive algorithms keep the two 3-vector halves as separate tensors.
+  body frame's origin. The small-batch algorithms use 6-vectors and 6x6 transforms (layout
+  below); the wide RNEA keeps the two 3-vector halves as separate tensors.
 * ``R_i``, ``p_i``: orientation and origin of body i's frame in its parent's frame, so the
   motion transform parent → child is ``ω_i = R_iᵀ ω_λ``, ``v_i = R_iᵀ (v_λ + ω_λ × p_i)`` and the
   force transform child → parent is ``f_λ = R_i f_i``, ``n_λ = R_i n_i + p_i × R_i f_i``.
@@ -72,22 +73,6 @@ def _check(robot: RobotModel, **arrays: torch.Tensor) -> None:
 # ---------------------------------------------------------------------------------------------
 # Small spatial helpers
 # ---------------------------------------------------------------------------------------------
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    if a.dim() != b.dim():  # linalg.cross broadcasts sizes but not the number of dimensions
-        a, b = torch.broadcast_tensors(a, b)
-    return torch.linalg.cross(a, b)
-
-
-def _rot_t(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Rᵀ x for R (..., 3, 3), x (..., 3)."""
-    return (x.unsqueeze(-2) @ R).squeeze(-2)
-
-
-def _rot(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """R x for R (..., 3, 3), x (..., 3)."""
-    return (R @ x.unsqueeze(-1)).squeeze(-1)
-
-
 def _skew(x: torch.Tensor) -> torch.Tensor:
     """[x]× (..., 3, 3) with [x]× y = x × y."""
     z = torch.zeros_like(x[..., 0])
@@ -95,58 +80,86 @@ def _skew(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([z, -x2, x1, x2, z, -x0, -x1, x0, z], -1).unflatten(-1, (3, 3))
 
 
-class _Joints:
-    """Constants of the joint models (built once per robot and cached on it).
-
-    Revolute joint: R_i(q) = R_tree (I + sin q K + (1 - cos q) K²) (Rodrigues, K = [a]×), so both
-    R_i and the 6x6 motion transform X_i(q) = [Rᵀ 0; -Rᵀ[p]× Rᵀ] are A0 + sin q A1 + (1 - cos q) A2
-    with constant coefficients. Prismatic joint: R_i = R_tree, p_i(q) = p_tree + R_tree a q, so X_i
-    is affine in q.
-    """
-
-    def __init__(self, robot: RobotModel):
-        self.n = robot.dof
-        self.parents = robot.parents
-        self.prismatic = robot.is_prismatic
-        K = _skew(robot.axis)  # (n, 3, 3)
-        Rt = robot.tree_rot
-        A = torch.stack([Rt, Rt @ K, Rt @ K @ K])  # (3, n, 3, 3)
-        self.A0, self.A1, self.A2 = (x.unbind(0) for x in A.unbind(0))
-        self.p = robot.tree_pos.unbind(0)
-        Rta = (Rt @ robot.axis.unsqueeze(-1)).squeeze(-1)  # (n, 3)
-        self.Rta = Rta.unbind(0)
-        self.a = robot.axis.unbind(0)
-        z3 = torch.zeros(3, dtype=Rt.dtype, device=Rt.device)
-        self.S = [torch.cat([z3, a]) if pr else torch.cat([a, z3]) for a, pr in zip(self.a, self.prismatic)]  # S_i (6,)
-        # 6x6 coefficients: X = X0 + s X1 + (1 - c) X2 (revolute) or X = X0 + q X1 (prismatic)
-        Et = A.transpose(-1, -2)  # (3, n, 3, 3)
-        P = _skew(robot.tree_pos)
-        lower = -Et @ P
-        X = _blocks(Et, torch.zeros_like(Et), lower, Et)  # (3, n, 6, 6)
-        Xp1 = _blocks(torch.zeros_like(Rt), torch.zeros_like(Rt), -Rt.transpose(-1, -2) @ _skew(Rta), torch.zeros_like(Rt))
-        self.X0, self.X1, self.X2 = (x.unbind(0) for x in X.unbind(0))
-        self.Xp1 = Xp1.unbind(0)
-        # component-first constants of the RNEA: [a]× (3, 3, 1), [p_tree]× (3, 3, 1), a (3, 1)
-        self.K3 = [(Ka.unsqueeze(-1), Pa.unsqueeze(-1), a.unsqueeze(-1)) for Ka, Pa, a in zip(K.unbind(0), P.unbind(0), self.a)]
-
-    def pose(self, i: int, qi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(R_i, p_i) of body i in its parent for joint positions qi (...,)."""
-        if self.prismatic[i]:
-            return self.A0[i].expand(*qi.shape, 3, 3), self.p[i] + self.Rta[i] * qi.unsqueeze(-1)
-        s, c = torch.sin(qi)[..., None, None], torch.cos(qi)[..., None, None]
-        return self.A0[i] + s * self.A1[i] + (1 - c) * self.A2[i], self.p[i].expand(*qi.shape, 3)
-
-    def motion_x(self, i: int, qi: torch.Tensor) -> torch.Tensor:
-        """6x6 motion transform parent → body i, (..., 6, 6)."""
-        if self.prismatic[i]:
-            return self.X0[i] + qi[..., None, None] * self.Xp1[i]
-        s, c = torch.sin(qi)[..., None, None], torch.cos(qi)[..., None, None]
-        return self.X0[i] + s * self.X1[i] + (1 - c) * self.X2[i]
-
-
 def _blocks(a, b, c, d):
     """[[a, b], [c, d]] from 3x3 blocks (..., 6, 6)."""
     return torch.cat([torch.cat([a, b], -1), torch.cat([c, d], -1)], -2)
+
+
+def _flatten(x: torch.Tensor, batch: torch.Size, tail: tuple[int, ...]) -> torch.Tensor:
+    """x (..., *tail) broadcast to the batch and flattened to (B, *tail)."""
+    if x.shape[: x.dim() - len(tail)] != batch:
+        x = x.expand(*batch, *tail)
+    shape = (batch.numel(), *tail)
+    return x if x.shape == shape else x.reshape(shape)
+
+
+def _batch_shape(robot: RobotModel, *xs: torch.Tensor) -> torch.Size:
+    """Broadcast batch shape of states xs (..., n) and the robot's dynamic parameters (the common
+    cases without torch.broadcast_shapes, whose cost is that of several tensor operations)."""
+    shapes = [s for s in (*(x.shape[:-1] for x in xs), robot.mass.shape[:-1], robot.com.shape[:-2],
+                          robot.inertia.shape[:-3], robot.armature.shape[:-1]) if len(s)]
+    if not shapes:
+        return torch.Size()
+    if all(s == shapes[0] for s in shapes[1:]):
+        return shapes[0]
+    return torch.broadcast_shapes(*shapes)
+
+
+class _Joints:
+    """Constants of the joint models (built once per robot and cached on it).
+
+    Revolute joint: R_i(q) = R_tree (I + sin q K + (1 - cos q) K²) (Rodrigues, K = [a]×), p_i = p_tree.
+    Prismatic joint: R_i = R_tree, p_i(q) = p_tree + R_tree a q. Both are R0 + f R1 + cos q R2 and
+    P0 + q P1 with constant coefficients and f = sin q (revolute) or q (prismatic), and so is the
+    6x6 motion transform X_i(q) = [Rᵀ 0; -Rᵀ[p]× Rᵀ] = C0 + f C1 + cos q C2.
+    """
+
+    def __init__(self, robot: RobotModel):
+        self.n = n = robot.dof
+        self.parents = robot.parents
+        self.prismatic = robot.is_prismatic
+        self.has_children = tuple(i in robot.parents for i in range(n))
+        Rt, axis = robot.tree_rot, robot.axis
+        pr = torch.tensor(self.prismatic, device=Rt.device).reshape(n, 1, 1)
+        K = _skew(axis)  # (n, 3, 3)
+        A0, A1, A2 = Rt, Rt @ K, Rt @ K @ K
+        Rta = Rt @ axis.unsqueeze(-1)  # R_tree a (n, 3, 1)
+        self.R0, self.R1, self.R2 = torch.where(pr, A0, A0 + A2), torch.where(pr, 0.0, A1), torch.where(pr, 0.0, -A2)  # (n, 3, 3)
+        self.P0, self.P1 = robot.tree_pos.unsqueeze(-1), torch.where(pr, Rta, 0.0)  # (n, 3, 1)
+        self.a0 = torch.cat([torch.zeros_like(robot.gravity), -robot.gravity]).unsqueeze(-1)  # a_0 = (0, -g), (6, 1)
+
+        # 6D algorithms, body-first (n, 1, ...) to broadcast over the batch
+        E0, E1, E2 = self.R0.mT, self.R1.mT, self.R2.mT  # Rᵀ = E0 + f E1 + cos q E2
+        P0, P1 = _skew(self.P0[..., 0]), _skew(self.P1[..., 0])  # [p]× = P0 + q P1
+        z33 = torch.zeros_like(Rt)
+        C = (_blocks(E0, z33, -E0 @ P0, E0), _blocks(E1, z33, -E1 @ P0 - E0 @ P1, E1), _blocks(E2, z33, -E2 @ P0, E2))
+        self.C0, self.C1, self.C2 = (x.unsqueeze(1) for x in C)  # (n, 1, 6, 6)
+        self.prismatic_mask = pr.unsqueeze(1) if any(self.prismatic) else None  # (n, 1, 1, 1)
+        z3 = torch.zeros_like(axis)
+        S = torch.where(pr[:, 0], torch.cat([z3, axis], -1), torch.cat([axis, z3], -1))  # S_i (n, 6)
+        self.S, self.St, self.Sn = S.reshape(n, 1, 6, 1), S.reshape(n, 1, 1, 6), S.unsqueeze(-1)  # Sn for (B, n, 6, 1)
+        self.Si = self.S.unbind(0)  # (1, 6, 1) each
+        self.eSt = (torch.eye(n, dtype=S.dtype, device=S.device).unsqueeze(-1) * S).unbind(0)  # e_i S_iᵀ (n, 6) each
+        Sw, Su = _skew(S[:, :3]), _skew(S[:, 3:])
+        self.nSxT = -_blocks(Sw, z33, Su, Sw).mT.contiguous()  # (-(S_i ×))ᵀ (n, 6, 6)
+
+        # wide RNEA, component-first: R0, R1, R2 (3, 3, 1); p_tree, R_tree a (3, 1); [a]×, [p_tree]× (3, 3, 1), a (3, 1)
+        self.R3 = list(zip(*(x.unsqueeze(-1).unbind(0) for x in (self.R0, self.R1, self.R2))))
+        self.p3 = list(zip(self.P0.unbind(0), Rta.unbind(0)))
+        self.K3 = [(Ka.unsqueeze(-1), Pa.unsqueeze(-1), a.unsqueeze(-1)) for Ka, Pa, a in zip(K.unbind(0), P0.unbind(0), axis.unbind(0))]
+
+    def poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R_i, p_i) of every body in its parent, (..., n, 3, 3) and (..., n, 3, 1), for q (..., n)."""
+        q = q.reshape(*q.shape, 1, 1)
+        R = torch.addcmul(torch.addcmul(self.R0, torch.sin(q), self.R1), torch.cos(q), self.R2)
+        return R, torch.addcmul(self.P0, q, self.P1)
+
+    def motion_transforms(self, q: torch.Tensor) -> torch.Tensor:
+        """Motion transforms parent → body X_i(q_i) of all joints (n, B, 6, 6), for q (n, B, 1, 1)."""
+        s, c = torch.sin(q), torch.cos(q)
+        if self.prismatic_mask is not None:
+            s = torch.where(self.prismatic_mask, q, s)
+        return torch.addcmul(torch.addcmul(self.C0, s, self.C1), c, self.C2)
 
 
 def _joints(robot: RobotModel) -> _Joints:
@@ -180,16 +193,91 @@ def _body_inertia(robot: RobotModel):
 
 
 def _build_body_inertia(robot: RobotModel):
+    return tuple(x.unbind(-1 - k) for k, x in enumerate(_body_inertia_stacked(robot)))
+
+
+def _body_inertia_stacked(robot: RobotModel):
+    """(m, h, I_o) of all bodies: (…, n), (…, n, 3), (…, n, 3, 3); I_o = I_c + m ([c]×)ᵀ[c]× (parallel axes)."""
     m, c, Ic = robot.mass, robot.com, robot.inertia
     h = m.unsqueeze(-1) * c
     eye = torch.eye(3, dtype=c.dtype, device=c.device)
     Io = Ic + m[..., None, None] * ((c * c).sum(-1)[..., None, None] * eye - c.unsqueeze(-1) * c.unsqueeze(-2))
-    return m.unbind(-1), h.unbind(-2), Io.unbind(-3)
+    return m, h, Io
 
 
-def _base_acc(robot: RobotModel, like: torch.Tensor, gravity: bool):
-    zero = torch.zeros(3, dtype=like.dtype, device=like.device)
-    return zero, (-robot.gravity if gravity else zero)
+def _spatial_inertia(robot: RobotModel, batch: torch.Size) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spatial inertias I_i = [I_o [h]×; [h]×ᵀ m 1] of all bodies and their transposes: (n, 6, 6)
+    for unbatched parameters, else body-first over the flattened batch, (n, B, 6, 6)."""
+    I, It = _cached(robot, "spatial_inertia", _build_spatial_inertia)
+    if I.dim() == 3:
+        return I, It
+    I = _flatten(I, batch, I.shape[-3:]).transpose(0, 1)
+    return I, I.mT
+
+
+def _build_spatial_inertia(robot: RobotModel) -> tuple[torch.Tensor, torch.Tensor]:
+    m, h, Io = _body_inertia_stacked(robot)
+    Hx = _skew(h)
+    eye = torch.eye(3, dtype=h.dtype, device=h.device)
+    I = _blocks(*torch.broadcast_tensors(Io, Hx, Hx.mT, m[..., None, None] * eye))  # (…, n, 6, 6)
+    return I, I.mT.contiguous()
+
+
+# ---------------------------------------------------------------------------------------------
+# The 6D layout of the small-batch algorithms
+#
+# The batch is flattened to B. Per body, spatial vectors are columns (B, 6, 1) and X_i is
+# (B, 6, 6), so each step of a recursion is one fused product (baddbmm). Stacked over bodies,
+# body-first, vectors are rows (n, B, 6), so a product with a per-body constant (I_i, S_i ×) is
+# one bmm for all bodies and the whole batch. Everything that does not recurse is done that way.
+# ---------------------------------------------------------------------------------------------
+def _body_first(x: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+    """Joint values (..., n) → (n, B, 1, 1)."""
+    n = x.shape[-1]
+    return _flatten(x, batch, (n,)).mT.reshape(n, batch.numel(), 1, 1)
+
+
+def _per_body(I: torch.Tensor, B: int) -> list[torch.Tensor]:
+    """Per-body (B, 6, 6) views of (n, 6, 6) or (n, B, 6, 6)."""
+    return list(I.expand(B, *I.shape).unbind(1) if I.dim() == 3 else I.unbind(0))
+
+
+def _rows_times(x: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """x_iᵀ M_i for every body i: rows x (n, B, 6) or (n, B, k, 6) times M_i, a per-body constant
+    (n, 6, 6) (one bmm for the whole batch) or per batch element, (n, B, 6, 6)."""
+    if M.dim() == 3:
+        return torch.bmm(x, M) if x.dim() == 3 else torch.bmm(x.flatten(1, 2), M).view(x.shape)
+    if x.dim() == 3:
+        return (x.unsqueeze(-1) * M).sum(-2)
+    return (x.unsqueeze(-1) * M.unsqueeze(2)).sum(-2)
+
+
+def _crf(v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """Force cross product v ×* f = (ω × n + u × f, ω × f) of 6-vectors as rows (..., 6)."""
+    w, u, fn, ff = v[..., :3], v[..., 3:], f[..., :3], f[..., 3:]
+    cross = torch.linalg.cross
+    return torch.cat([cross(w, fn) + cross(u, ff), cross(w, ff)], -1)
+
+
+def _forward_pass(parents, X, b, base=None) -> list[torch.Tensor]:
+    """x_i = X_i x_λ + b_i from the base outwards, with x_λ = base (B, 6, 1) at the root (0 when None)."""
+    x = [None] * len(b)
+    for i, lam in enumerate(parents):
+        if lam >= 0:
+            x[i] = torch.baddbmm(b[i], X[i], x[lam])
+        else:
+            x[i] = b[i] if base is None else torch.baddbmm(b[i], X[i], base)
+    return x
+
+
+def _backward_pass(parents, Xt, f) -> list[torch.Tensor]:
+    """f_λ += X_iᵀ f_i from the leaves inwards (each body's f then holds its subtree's)."""
+    f = list(f)
+    for i in reversed(range(len(f))):
+        lam = parents[i]
+        if lam >= 0:
+            f[lam] = torch.baddbmm(f[lam], Xt[i], f[i])
+    return f
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,77 +308,55 @@ def _rnea_inertia3(robot: RobotModel, batch: torch.Size):
             [flat(x, (3, 3)).permute(1, 2, 0) for x in Io])
 
 
-_WIDE_BATCH = 256  # batch size from which the component-first RNEA is faster (measured on CPU)
+_WIDE_BATCH = 1100  # batch size from which the component-first RNEA is faster (2-core CPU: ~1100 puma560, ~1500 two_link)
 
 
 def _rnea(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
     """RNEA (RBDA §5.3, Table 5.1); two layouts of the same recursion, chosen by batch size."""
-    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], robot.param_batch_shape)
+    batch = _batch_shape(robot, q, qd, qdd)
     if batch.numel() >= _WIDE_BATCH:
-        return _rnea_wide(robot, q, qd, qdd, gravity, armature)
-    return _rnea_narrow(robot, q, qd, qdd, gravity, armature)
+        return _rnea_wide(robot, q, qd, qdd, batch, gravity, armature)
+    return _rnea_narrow(robot, q, qd, qdd, batch, gravity, armature)
 
 
-def _rnea_narrow(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
-    """RNEA in the batch-first layout: few operations, for small batches (per-op overhead bound)."""
+def _rnea_narrow(robot: RobotModel, q, qd, qdd, batch: torch.Size, gravity: bool, armature: bool) -> torch.Tensor:
+    """RNEA in the 6D layout, for small batches, whose cost is the number of operations: three
+    recursions of one ``baddbmm`` per body, the rest for all bodies at once."""
     J = _joints(robot)
-    m, h, Io = _body_inertia(robot)
-    qs, qds, qdds = q.unbind(-1), qd.unbind(-1), qdd.unbind(-1)
-    zero, g0 = _base_acc(robot, q, gravity)
-    w, v, dw, dv, R, p, n_, f_ = ([None] * J.n for _ in range(8))
-    for i in range(J.n):
-        Ri, pi = J.pose(i, qs[i])
-        lam = J.parents[i]
-        if lam < 0:  # base: at rest, accelerating with -g
-            wi = zero.expand_as(pi)
-            vi = wi
-            dwi = wi
-            dvi = _rot_t(Ri, g0)
-        else:
-            # ω_i = Rᵀ ω_λ, v_i = Rᵀ (v_λ + ω_λ × p), likewise for accelerations
-            wi = _rot_t(Ri, w[lam])
-            vi = _rot_t(Ri, v[lam] + _cross(w[lam], pi))
-            dwi = _rot_t(Ri, dw[lam])
-            dvi = _rot_t(Ri, dv[lam] + _cross(dw[lam], pi))
-        s_qd = J.a[i] * qds[i].unsqueeze(-1)  # joint velocity along the axis
-        if J.prismatic[i]:
-            vi = vi + s_qd
-            # a_i = X a_λ + S q̈ + v_i × S q̇
-            dvi = dvi + J.a[i] * qdds[i].unsqueeze(-1) + _cross(wi, s_qd)
-        else:
-            wi = wi + s_qd
-            dwi = dwi + J.a[i] * qdds[i].unsqueeze(-1) + _cross(wi, s_qd)
-            dvi = dvi + _cross(vi, s_qd)
-        # f_i = I_i a_i + v_i ×* I_i v_i, with I (ω, v) = (I_o ω + h × v, m v - h × ω)
-        hn = _rot(Io[i], wi) + _cross(h[i], vi)
-        hf = m[i].unsqueeze(-1) * vi - _cross(h[i], wi)
-        n_[i] = _rot(Io[i], dwi) + _cross(h[i], dvi) + _cross(wi, hn) + _cross(vi, hf)
-        f_[i] = m[i].unsqueeze(-1) * dvi - _cross(h[i], dwi) + _cross(wi, hf)
-        w[i], v[i], dw[i], dv[i], R[i], p[i] = wi, vi, dwi, dvi, Ri, pi
-    tau = [None] * J.n
-    for i in reversed(range(J.n)):
-        tau[i] = (J.a[i] * (f_[i] if J.prismatic[i] else n_[i])).sum(-1)  # τ_i = S_iᵀ f_i
-        lam = J.parents[i]
-        if lam >= 0:  # f_λ += X_iᵀ f_i
-            Rf = _rot(R[i], f_[i])
-            n_[lam] = n_[lam] + _rot(R[i], n_[i]) + _cross(p[i], Rf)
-            f_[lam] = f_[lam] + Rf
-    tau = torch.stack(torch.broadcast_tensors(*tau), -1)
+    n = J.n
+    B = batch.numel()
+    q4, qd4, qdd4 = (_body_first(x, batch) for x in (q, qd, qdd))  # (n, B, 1, 1)
+    _, It = _spatial_inertia(robot, batch)  # I_iᵀ
+    X = J.motion_transforms(q4)  # (n, B, 6, 6)
+    Xs, Xt = X.unbind(0), X.mT.unbind(0)
+    # v_i = X_i v_λ + S_i q̇_i
+    v = torch.stack(_forward_pass(J.parents, Xs, (J.S * qd4).unbind(0)))  # (n, B, 6, 1)
+    v = v.view(n, B, 6)
+    # c_i = v_i × S_i q̇_i = -q̇_i (S_i ×) v_i; a_i = X_i a_λ + S_i q̈_i + c_i from a_0 = (0, -g)
+    c = _rows_times(v, J.nSxT).view(n, B, 6, 1) * qd4
+    base = J.a0.expand(B, 6, 1) if gravity else None
+    a = torch.stack(_forward_pass(J.parents, Xs, torch.addcmul(c, J.S, qdd4).unbind(0), base))  # (n, B, 6, 1)
+    # f_i = I_i a_i + v_i ×* I_i v_i
+    f = _rows_times(a.view(n, B, 6), It) + _crf(v, _rows_times(v, It))  # (n, B, 6)
+    # f_λ += X_iᵀ f_i; τ_i = S_iᵀ f_i
+    f = torch.stack(_backward_pass(J.parents, Xt, f.view(n, B, 6, 1).unbind(0)), 1)  # (B, n, 6, 1)
+    tau = (J.Sn * f).sum((-2, -1)).reshape(*batch, n)
     if armature:
-        tau = tau + robot.armature * qdd
+        tau = torch.addcmul(tau, robot.armature, qdd)
     return tau
 
 
-def _rnea_wide(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
+def _rnea_wide(robot: RobotModel, q, qd, qdd, batch: torch.Size, gravity: bool, armature: bool) -> torch.Tensor:
     """RNEA with every spatial quantity in a component-first layout, (3, B) vectors and (3, 3, B)
     rotations: a handful of large elementwise kernels per step instead of many tiny batched
-    matmuls (2x faster at batch 4096, 2x slower at batch 1). Cross products with a constant
-    vector c are applied as the matrix [c]×.""" 
+    matmuls (faster than the 6D layout from about batch 1100 on, 2x at batch 4096). Cross
+    products with a constant vector c are applied as the matrix [c]×."""
     J = _joints(robot)
     n = J.n
-    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], robot.param_batch_shape)
     flat = lambda x: x.expand(*batch, n).reshape(-1, n).T  # (n, B)  # noqa: E731
-    qs, qds, qdds = flat(q).unbind(0), flat(qd).unbind(0), flat(qdd).unbind(0)
+    qf = flat(q)
+    qs, qds, qdds = qf.unbind(0), flat(qd).unbind(0), flat(qdd).unbind(0)
+    sin_q, cos_q = torch.sin(qf).unbind(0), torch.cos(qf).unbind(0)  # all joints at once
     m, Hx, Io = _rnea_inertia3(robot, batch)
     K3 = J.K3  # per joint: [a]× (3, 3, 1), [p]× (3, 3, 1), a (3, 1)
     g0 = (-robot.gravity if gravity else torch.zeros_like(robot.gravity)).unsqueeze(-1)  # (3, 1), base acceleration
@@ -298,12 +364,12 @@ def _rnea_wide(robot: RobotModel, q, qd, qdd, gravity: bool = True, armature: bo
     for i in range(n):
         Ax, Px, a = K3[i]
         p = None  # a prismatic joint's origin moves: p(q) = p_tree + R_tree a q, crossed explicitly
+        R0, R1, R2 = J.R3[i]
         if J.prismatic[i]:
-            R = J.A0[i].unsqueeze(-1)
-            p = J.p[i].unsqueeze(-1) + J.Rta[i].unsqueeze(-1) * qs[i]
-        else:  # R = A0 + sin q A1 + (1 - cos q) A2 (Rodrigues)
-            s, c = torch.sin(qs[i]), torch.cos(qs[i])
-            R = J.A0[i].unsqueeze(-1) + s * J.A1[i].unsqueeze(-1) + (1 - c) * J.A2[i].unsqueeze(-1)
+            R = R0
+            p = torch.addcmul(J.p3[i][0], J.p3[i][1], qs[i])
+        else:  # R = A0 + sin q A1 + (1 - cos q) A2 (Rodrigues) = R0 + sin q R1 + cos q R2
+            R = torch.addcmul(torch.addcmul(R0, sin_q[i], R1), cos_q[i], R2)
         lam = J.parents[i]
         if lam < 0:  # base at rest, accelerating with -g
             w = v = dw = None
@@ -377,123 +443,87 @@ def bias_torques(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, check:
 
 
 # ---------------------------------------------------------------------------------------------
-# CRBA (RBDA §6.2)
+# Joint-space inertia (RBDA §6.1)
 # ---------------------------------------------------------------------------------------------
-def _crba(robot: RobotModel, q: torch.Tensor) -> torch.Tensor:
+def _joint_space_inertia(robot: RobotModel, q: torch.Tensor) -> torch.Tensor:
+    """H(q) = Σ_i J_iᵀ I_i J_i (+ armature) (..., n, n), RBDA §6.1, in the 6D layout.
+
+    J_i (6, n) is body i's Jacobian in its own coordinates, v_i = J_i q̇: J_i = X_i J_λ + S_i e_iᵀ.
+    The CRBA (RBDA §6.2) groups the same sum by composite inertias; this order needs no 6x6 by
+    6x6 products, only one (n x 6) by (6 x 6) product per body, and the sum is a single bmm.
+    """
     J = _joints(robot)
-    m, h, Io = _body_inertia(robot)
-    qs = q.unbind(-1)
-    poses = [J.pose(i, qs[i]) for i in range(J.n)]
-    # composite inertia (m, h, I_o) of the subtree of each body, in that body's frame
-    mc, hc, Ic = list(m), list(h), list(Io)
-    for i in reversed(range(J.n)):
-        lam = J.parents[i]
-        if lam >= 0:
-            R, p = poses[i]
-            Rh = _rot(R, hc[i])
-            P, H = _skew(p), _skew(Rh)
-            # I_c,λ += X_iᵀ I_c,i X_i, in (m, h, I_o) form (parallel-axis theorem for a shifted, rotated body)
-            mc[lam] = mc[lam] + mc[i]
-            hc[lam] = hc[lam] + Rh + mc[i].unsqueeze(-1) * p
-            Ic[lam] = Ic[lam] + R @ Ic[i] @ R.transpose(-1, -2) - mc[i][..., None, None] * (P @ P) - H @ P - P @ H
-    H_ = [[None] * J.n for _ in range(J.n)]
-    for i in range(J.n):
-        a = J.a[i]
-        # F = I_c,i S_i
-        if J.prismatic[i]:
-            nF, fF = _cross(hc[i], a), mc[i].unsqueeze(-1) * a
-            H_[i][i] = (a * fF).sum(-1)
-        else:
-            nF, fF = _rot(Ic[i], a), _cross(a, hc[i])
-            H_[i][i] = (a * nF).sum(-1)
-        H_[i][i] = H_[i][i] + robot.armature[..., i]
-        j = i
-        while J.parents[j] >= 0:
-            R, p = poses[j]
-            fF = _rot(R, fF)  # F = X_jᵀ F
-            nF = _rot(R, nF) + _cross(p, fF)
-            j = J.parents[j]
-            H_[i][j] = H_[j][i] = (J.a[j] * (fF if J.prismatic[j] else nF)).sum(-1)
-    zero = torch.zeros((), dtype=q.dtype, device=q.device)
-    rows = [torch.stack(torch.broadcast_tensors(*[x if x is not None else zero for x in row]), -1) for row in H_]
-    return torch.stack(torch.broadcast_tensors(*rows), -2)
+    n = J.n
+    batch = _batch_shape(robot, q)
+    B = batch.numel()
+    I, _ = _spatial_inertia(robot, batch)
+    Xt = J.motion_transforms(_body_first(q, batch)).mT.unbind(0)  # X_iᵀ (B, 6, 6)
+    # J_iᵀ = J_λᵀ X_iᵀ + e_i S_iᵀ, as rows (B, n, 6)
+    Jt = [None] * n
+    for i, lam in enumerate(J.parents):
+        Jt[i] = J.eSt[i].expand(B, n, 6) if lam < 0 else torch.baddbmm(J.eSt[i], Jt[lam], Xt[i])
+    JtI = _rows_times(torch.stack(Jt), I)  # J_iᵀ I_i (n, B, n, 6)
+    # Σ_i (J_iᵀ I_i) J_i, contracting over bodies and the 6 components at once
+    H = torch.bmm(JtI.permute(1, 2, 0, 3).reshape(B, n, 6 * n), torch.stack(Jt, 2).view(B, n, 6 * n).mT)
+    H = (H + H.mT).reshape(*batch, n, n)  # 2 H, symmetric to the last bit
+    return torch.add(torch.diag_embed(robot.armature), H, alpha=0.5)
 
 
 def mass_matrix(robot: RobotModel, q: torch.Tensor, *, check: bool = True) -> torch.Tensor:
-    """Joint-space inertia M(q) (..., n, n) by the composite-rigid-body algorithm (RBDA §6.2), armature included."""
+    """Joint-space inertia M(q) = Σ_i J_iᵀ I_i J_i (..., n, n) (RBDA §6.1), armature included."""
     if check:
         _check(robot, q=q)
-    H = _crba(robot, q)
-    batch = torch.broadcast_shapes(q.shape[:-1], robot.param_batch_shape)
-    return H.expand(*batch, robot.dof, robot.dof)
+    return _joint_space_inertia(robot, q)
 
 
 # ---------------------------------------------------------------------------------------------
 # ABA (RBDA §7.3)
 # ---------------------------------------------------------------------------------------------
-def _spatial_inertia(m, h, Io) -> torch.Tensor:
-    """6x6 spatial inertia [I_o [h]×; [h]×ᵀ m 1] (..., 6, 6)."""
-    Hx = _skew(h)
-    eye = torch.eye(3, dtype=h.dtype, device=h.device)
-    top = torch.cat(torch.broadcast_tensors(Io, Hx), -1)
-    bottom = torch.cat(torch.broadcast_tensors(Hx.transpose(-1, -2), m[..., None, None] * eye), -1)
-    return torch.cat([top, bottom], -2)
-
-
-def _crm(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Motion cross product v × x for 6-vectors (angular first)."""
-    w, u = v[..., :3], v[..., 3:]
-    xw, xu = x[..., :3], x[..., 3:]
-    return torch.cat([_cross(w, xw), _cross(w, xu) + _cross(u, xw)], -1)
-
-
-def _crf(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Force cross product v ×* x for 6-vectors (angular first)."""
-    w, u = v[..., :3], v[..., 3:]
-    xn, xf = x[..., :3], x[..., 3:]
-    return torch.cat([_cross(w, xn) + _cross(u, xf), _cross(w, xf)], -1)
-
-
 def _aba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
+    """Articulated-body algorithm (RBDA §7.3, Table 7.1) in the 6D layout: its three passes take
+    one to a dozen fused products per body, the rest is done for all bodies at once."""
     J = _joints(robot)
-    I6 = _cached(robot, "spatial_inertia", lambda r: [_spatial_inertia(*x) for x in zip(*_build_body_inertia(r))])
-    qs, qds, taus = q.unbind(-1), qd.unbind(-1), tau.unbind(-1)
-    S = J.S
-    X, v, c, IA, pA = ([None] * J.n for _ in range(5))
-    for i in range(J.n):
-        X[i] = J.motion_x(i, qs[i])
-        vJ = S[i] * qds[i].unsqueeze(-1)
-        lam = J.parents[i]
-        v[i] = vJ if lam < 0 else (X[i] @ v[lam].unsqueeze(-1)).squeeze(-1) + vJ
-        c[i] = _crm(v[i], vJ)  # c_i = v_i × S_i q̇_i
-        IA[i] = I6[i]
-        pA[i] = _crf(v[i], (IA[i] @ v[i].unsqueeze(-1)).squeeze(-1))  # p_i = v_i ×* I_i v_i
-    U, D, u = ([None] * J.n for _ in range(3))
-    for i in reversed(range(J.n)):
-        U[i] = IA[i] @ S[i]  # U = I^A S
-        D[i] = (S[i] * U[i]).sum(-1) + robot.armature[..., i]  # D = Sᵀ U (+ armature)
-        u[i] = taus[i] - (S[i] * pA[i]).sum(-1)  # u = τ - Sᵀ p^A
+    n = J.n
+    batch = _batch_shape(robot, q, qd, tau)
+    B = batch.numel()
+    q4, qd4, tau4 = (_body_first(x, batch) for x in (q, qd, tau))  # (n, B, 1, 1)
+    I, It = _spatial_inertia(robot, batch)
+    arm = robot.armature.reshape(n, 1, 1, 1) if robot.armature.dim() == 1 else _body_first(robot.armature, batch)
+    X = J.motion_transforms(q4)  # (n, B, 6, 6)
+    Xs, Xt = X.unbind(0), X.mT.unbind(0)
+    # v_i = X_i v_λ + S_i q̇_i
+    v = torch.stack(_forward_pass(J.parents, Xs, (J.S * qd4).unbind(0))).view(n, B, 6)
+    # c_i = v_i × S_i q̇_i = -q̇_i (S_i ×) v_i; p^A_i = v_i ×* I_i v_i
+    c = (_rows_times(v, J.nSxT).view(n, B, 6, 1) * qd4).unbind(0)
+    pA = list(_crf(v, _rows_times(v, It)).view(n, B, 6, 1).unbind(0))
+    IA = _per_body(I, B)
+    S, St = J.S.expand(n, B, 6, 1).unbind(0), J.St.expand(n, B, 1, 6).unbind(0)
+    taus, arms = tau4.unbind(0), arm.unbind(0)
+    UD, uD = [None] * n, [None] * n  # D⁻¹ U_iᵀ (B, 1, 6) and D⁻¹ u_i (B, 1, 1)
+    for i in reversed(range(n)):
+        U = torch.bmm(IA[i], S[i])  # U = I^A S
+        D = torch.baddbmm(arms[i], St[i], U)  # D = Sᵀ U (+ armature)
+        u = torch.baddbmm(taus[i], St[i], pA[i], alpha=-1)  # u = τ - Sᵀ p^A
+        Uf = U / D
+        UD[i], uD[i] = Uf.mT, u / D
         lam = J.parents[i]
         if lam >= 0:
-            Uf = U[i] / D[i].unsqueeze(-1)
-            Ia = IA[i] - U[i].unsqueeze(-1) * Uf.unsqueeze(-2)  # I^a = I^A - U D⁻¹ Uᵀ
-            pa = pA[i] + (Ia @ c[i].unsqueeze(-1)).squeeze(-1) + Uf * u[i].unsqueeze(-1)  # p^a = p^A + I^a c + U D⁻¹ u
-            Xt = X[i].transpose(-1, -2)
-            IA[lam] = IA[lam] + Xt @ Ia @ X[i]
-            pA[lam] = pA[lam] + (Xt @ pa.unsqueeze(-1)).squeeze(-1)
-    a0 = torch.cat([torch.zeros_like(robot.gravity), -robot.gravity])
-    a, qdd = [None] * J.n, [None] * J.n
-    for i in range(J.n):
-        lam = J.parents[i]
-        a_par = a0 if lam < 0 else a[lam]
-        ai = (X[i] @ a_par.unsqueeze(-1)).squeeze(-1) + c[i]  # a' = X a_λ + c
-        qdd[i] = (u[i] - (U[i] * ai).sum(-1)) / D[i]  # q̈ = D⁻¹ (u - Uᵀ a')
-        a[i] = ai + S[i] * qdd[i].unsqueeze(-1)
-    return torch.stack(torch.broadcast_tensors(*qdd), -1)
+            Ia = torch.addcmul(IA[i], U, UD[i], value=-1)  # I^a = I^A - U D⁻¹ Uᵀ
+            pa = torch.addcmul(torch.baddbmm(pA[i], Ia, c[i]), Uf, u)  # p^a = p^A + I^a c + U D⁻¹ u
+            IA[lam] = torch.baddbmm(IA[lam], Xt[i], torch.bmm(Ia, Xs[i]))  # I^A_λ += Xᵀ I^a X
+            pA[lam] = torch.baddbmm(pA[lam], Xt[i], pa)  # p^A_λ += Xᵀ p^a
+    a0 = J.a0.expand(B, 6, 1)  # gravity as a base acceleration
+    a, qdd = [None] * n, [None] * n
+    for i, lam in enumerate(J.parents):
+        ai = torch.baddbmm(c[i], Xs[i], a0 if lam < 0 else a[lam])  # a' = X a_λ + c
+        qdd[i] = torch.baddbmm(uD[i], UD[i], ai, alpha=-1)  # q̈ = D⁻¹ (u - Uᵀ a')
+        if J.has_children[i]:
+            a[i] = torch.addcmul(ai, J.Si[i], qdd[i])  # a = a' + S q̈
+    return torch.cat(qdd, -1).reshape(*batch, n)  # (B, 1, n) -> (..., n)
 
 
 def _fd_crba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
-    H = _crba(robot, q)
+    H = _joint_space_inertia(robot, q)
     C = _rnea(robot, q, qd, torch.zeros_like(q + qd))
     L = torch.linalg.cholesky(H)
     return torch.cholesky_solve((tau - C).unsqueeze(-1), L).squeeze(-1)  # q̈ = H⁻¹ (τ - C)
@@ -507,7 +537,7 @@ def forward_dynamics(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, tau: 
     """q̈ = M(q)⁻¹ (τ - C(q, q̇) q̇ - G(q)) (..., n).
 
     ``method="aba"``: articulated-body algorithm, O(n) (RBDA §7.3). ``method="crba"``: mass
-    matrix by CRBA and a Cholesky solve (spatial_v2's ``FDcrb``), often faster for small n.
+    matrix and a Cholesky solve (spatial_v2's ``FDcrb``), often faster for small n.
     """
     if method not in FORWARD_DYNAMICS_METHODS:
         raise ValueError(f"unknown forward-dynamics method {method!r}; choose one of {', '.join(FORWARD_DYNAMICS_METHODS)}")
@@ -524,7 +554,7 @@ def coriolis_matrix(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, che
 
     C_ij = Σ_k Γ_ijk q̇_k with Γ_ijk = ½ (∂M_ij/∂q_k + ∂M_ik/∂q_j - ∂M_jk/∂q_i); equivalently
     C = ½ Ṁ + ½ (A - Aᵀ) with A_ij = Σ_k ∂M_ik/∂q_j q̇_k. The partial derivatives ∂M/∂q_k are
-    exact (forward-mode automatic differentiation of the CRBA), so C q̇ equals the RNEA's
+    exact (forward-mode automatic differentiation of the mass matrix), so C q̇ equals the RNEA's
     velocity product terms to rounding.
     """
     if check:
@@ -532,7 +562,7 @@ def coriolis_matrix(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, che
     n = robot.dof
     q, qd = (x.contiguous() for x in torch.broadcast_tensors(q, qd))  # jvp needs q without stride-0 views
     eye = torch.eye(n, dtype=q.dtype, device=q.device)
-    dM = [torch.func.jvp(lambda x: _crba(robot, x), (q,), (eye[k].expand_as(q),))[1] for k in range(n)]  # ∂M/∂q_k
+    dM = [torch.func.jvp(lambda x: _joint_space_inertia(robot, x), (q,), (eye[k].expand_as(q),))[1] for k in range(n)]  # ∂M/∂q_k
     dM = torch.stack(dM, -1)  # (..., n, n, n): [i, j, k] = ∂M_ij/∂q_k
     Mdot = (dM * qd[..., None, None, :]).sum(-1)
     A = (dM.transpose(-1, -2) * qd[..., None, None, :]).sum(-1)  # A_ij = Σ_k ∂M_ik/∂q_j q̇_k
@@ -544,23 +574,21 @@ def forward_kinematics(robot: RobotModel, q: torch.Tensor, *, check: bool = True
     if check:
         _check(robot, q=q)
     J = _joints(robot)
-    qs = q.unbind(-1)
+    R, p = (x.unbind(-3) for x in J.poses(q))
     Rw, pw = [None] * J.n, [None] * J.n
-    for i in range(J.n):
-        R, p = J.pose(i, qs[i])
-        lam = J.parents[i]
+    for i, lam in enumerate(J.parents):
         if lam < 0:
-            Rw[i], pw[i] = R, p
-        else:
-            Rw[i], pw[i] = Rw[lam] @ R, pw[lam] + _rot(Rw[lam], p)
-    return torch.stack(Rw, -3), torch.stack(pw, -2)
+            Rw[i], pw[i] = R[i], p[i]
+        else:  # R_0i = R_0λ R_i, p_0i = p_0λ + R_0λ p_i
+            Rw[i], pw[i] = Rw[lam] @ R[i], pw[lam] + Rw[lam] @ p[i]
+    return torch.stack(Rw, -3), torch.stack(pw, -3).squeeze(-1)
 
 
 def kinetic_energy(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """T = ½ q̇ᵀ M(q) q̇ (...,), J; the rotors' energy ½ G² J_m q̇² included."""
     if check:
         _check(robot, q=q, qd=qd)
-    M = _crba(robot, q)
+    M = _joint_space_inertia(robot, q)
     return 0.5 * (qd.unsqueeze(-2) @ M @ qd.unsqueeze(-1)).squeeze(-1).squeeze(-1)
 
 

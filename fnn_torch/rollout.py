@@ -241,8 +241,13 @@ def _structure(plant: Plant, controller, state: LoopState, integrator: str, K: i
 # ---------------------------------------------------------------------------------------------
 def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
                          integrator: str = "rk4", friction=None) -> int:
-    """Bytes the autograd graph keeps per control step (saved tensors of one eager step, storages counted once)."""
+    """Bytes the autograd graph keeps per control step (saved tensors of one eager step, storages counted once).
+
+    The probe's state requires grad, as every state after the first does in a training rollout.
+    """
     seen: dict[tuple, int] = {}
+    grad = lambda x: None if x is None else x.detach().clone().requires_grad_(x.is_floating_point())  # noqa: E731
+    state = LoopState(grad(state.q), grad(state.qd), {k: grad(v) for k, v in state.controller.items()}, grad(state.encoder))
 
     def pack(t):
         if isinstance(t, torch.Tensor):

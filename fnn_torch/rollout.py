@@ -33,7 +33,7 @@ from .plant import Plant
 from .reference import Reference
 
 __all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
-           "SimulationError", "COMPILE_OPTIONS", "worth_compiling", "estimate_step_memory", "choose_checkpoint_every"]
+           "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling", "estimate_step_memory", "choose_checkpoint_every"]
 
 
 class SimulationError(FloatingPointError):
@@ -169,10 +169,18 @@ def _stack(records: list[Record]) -> Record:
 
 
 def _cat(records: list[Record]) -> Record:
+    """Concatenate records along time, one field at a time, releasing the pieces as it goes (the list
+    is emptied): the peak is the records plus one field, not twice the records."""
     if len(records) == 1:
-        return records[0]
-    info = {key: torch.cat([r.info[key] for r in records]) for key in records[0].info}
-    return Record(*(torch.cat([r[i] for r in records]) for i in range(6)), info)
+        return records.pop()
+    keys = list(records[0].info)
+    pieces = [[r[i] for r in records] for i in range(6)] + [[r.info[k] for r in records] for k in keys]
+    records.clear()
+    out = []
+    for chunks in pieces:
+        out.append(torch.cat(chunks))
+        chunks.clear()
+    return Record(*out[:6], dict(zip(keys, out[6:])))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -260,13 +268,22 @@ def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: Ste
     return sum(seen.values())
 
 
+# The backward of a segment holds its recomputed graph and, beside it, the gradients flowing through
+# it: measured 1.45x the saved tensors (benchmarks/rollout.py, B = 1024, 10 s); 1.6 leaves a margin.
+BACKWARD_FACTOR = 1.6
+# What a trajectory holds after the forward (its records, the loss's graph over them, allocator slack)
+# measured 1.9x the record tensors themselves (same benchmark).
+RECORD_FACTOR = 2.0
+
+
 def choose_checkpoint_every(T: int, step_bytes: int, state_bytes: int, record_bytes: int, budget: int) -> int | None:
     """The longest checkpoint segment (control steps) whose backward fits ``budget`` bytes; None = no checkpointing.
 
-    Peak ≈ records (T · record_bytes, kept either way) + segment boundaries (T / K · state_bytes) + one
-    segment's graph, recomputed in the backward (K · step_bytes).
+    Peak ≈ records (T · record_bytes · RECORD_FACTOR, kept either way) + segment boundaries (T / K · state_bytes) + one
+    segment's graph recomputed in the backward, with its gradients (K · step_bytes · BACKWARD_FACTOR).
     """
-    fixed = T * record_bytes
+    step_bytes = math.ceil(step_bytes * BACKWARD_FACTOR)
+    fixed = T * math.ceil(record_bytes * RECORD_FACTOR)
     if fixed + T * step_bytes <= budget:
         return None
     best = None

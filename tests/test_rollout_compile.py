@@ -226,12 +226,17 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(two_link, monkeypa
 # ---------------------------------------------------------------------------------------------
 # memory budget
 # ---------------------------------------------------------------------------------------------
-def test_choose_checkpoint_every_closed_form():
+def test_choose_checkpoint_every_closed_form(monkeypatch):
+    monkeypatch.setattr(rollout, "BACKWARD_FACTOR", 1.0)
+    monkeypatch.setattr(rollout, "RECORD_FACTOR", 1.0)
     # no checkpointing when the whole graph fits
     assert choose_checkpoint_every(100, step_bytes=10, state_bytes=1, record_bytes=1, budget=1100) is None
     # otherwise the longest K with T*r + ceil(T/K)*s + K*m <= budget: 100 + ceil(100/K)*5 + 10K <= 400;
     # K = 28: 100 + 4*5 + 280 = 400 fits, K = 29: 100 + 4*5 + 290 = 410 does not
     assert choose_checkpoint_every(100, step_bytes=10, state_bytes=5, record_bytes=1, budget=400) == 28
+    # the backward counts BACKWARD_FACTOR times the saved tensors: m = 20; K = 13: 100 + 8*5 + 260 = 400 fits, K = 14: 420
+    monkeypatch.setattr(rollout, "BACKWARD_FACTOR", 2.0)
+    assert choose_checkpoint_every(100, step_bytes=10, state_bytes=5, record_bytes=1, budget=400) == 13
     with pytest.raises(ValueError, match=r"memory_budget = 0 MiB cannot hold this rollout's backward"):
         choose_checkpoint_every(100, step_bytes=10, state_bytes=5, record_bytes=1, budget=150)
 

@@ -143,11 +143,12 @@ def control_step(plant: Plant, controller, state: LoopState, inputs: StepInputs,
     q, qd = state.q, state.qd
     q_m, qd_m, encoder = plant.measure(q, qd, inputs.noise_q, inputs.noise_qd, state.encoder)
     u, cstate, info = controller(state.controller, inputs.ref, (q_m, qd_m))
+    q_next, qd_next = q, qd
     qdd_k = tau_k = None
     for s in range(timing.substeps):
         td = None if inputs.disturbance is None else inputs.disturbance[s]
         f = lambda q_, qd_: plant.acceleration(q_, qd_, u, td, friction)  # noqa: E731
-        q_next, qd_next, qdd_s, tau_s = step(f, q if s == 0 else q_next, qd if s == 0 else qd_next, timing.dt)
+        q_next, qd_next, qdd_s, tau_s = step(f, q_next, qd_next, timing.dt)
         if s == 0:
             qdd_k, tau_k = qdd_s, tau_s
     return LoopState(q_next, qd_next, cstate, encoder), Record(q, qd, qdd_k, u, tau_k, q_m, info)
@@ -195,7 +196,7 @@ COMPILE_OPTIONS = {
     "chunk": 4,  # control steps per compiled chunk (K)
     "cpp_wrapper_on_cpu": True,
     "recompile_limit": 64,  # one graph per controller type x plant structure x shape
-    "auto_min_steps": 10_000,  # compile="auto" on the CPU: compile from this many control steps of one structure
+    "auto_min_steps": 50_000,  # compile="auto" on the CPU: from this many control steps of one structure a cold compile pays
 }
 COMPILE_MODES = (True, False, "auto")
 _COMPILED: dict = {}  # (device type, backend) -> compiled run_steps

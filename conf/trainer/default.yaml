@@ -16,7 +16,7 @@ integrator: semi_implicit  # training integrator: semi_implicit, rk4 or euler
 truncate_every: null    # control steps between detaches (truncated BPTT), null = full BPTT
 checkpoint_every: null  # control steps per gradient-checkpointing segment, null = chosen from memory_budget_gb
 memory_budget_gb: 2.0   # GiB, bound on a stage-2 backward: picks checkpoint_every when it is null (null = no bound)
-compile: auto           # torch.compile the closed loop: true, false or auto (CUDA, or CPU stages of >= 10k control steps)
+compile: auto           # torch.compile the closed loop: true, false or auto (CUDA, or CPU stages of >= 50k control steps)
 save_every: 5           # epochs between last.pt writes
 val_every: 10           # epochs between validation rollouts (val/rmse_j*)
 histograms_every: 10    # epochs between TensorBoard histograms

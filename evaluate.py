@@ -112,10 +112,8 @@ def evaluate(cfg: dict, out_dir: Path) -> dict:
     T = train_cfg["trainer"]
     control_dt = T["control_dt"]
     controllers = load_controllers(ckpt_dir, train_cfg, nominal, plant, control_dt)
-    if cfg["compile"] not in (None, True, False, "auto"):
-        raise ConfigError(f"config key compile is {cfg['compile']!r}; choose true, false, auto or null (the run's trainer.compile)")
     rollout = {"dt": cfg["dt"] or T["eval_dt"], "control_dt": control_dt, "integrator": cfg["integrator"] or T["eval_integrator"],
-               "compile": T.get("compile", False) if cfg["compile"] is None else cfg["compile"]}
+               "compile": T["compile"] if cfg["compile"] is None else cfg["compile"]}
     writer = SummaryWriter(str(out_dir / "tb"))
     fig_dir = out_dir / "figures"
     results, report, rows, skipped = [], ["# Closed-loop evaluation", "", f"run: `{ckpt_dir.parent}`", ""], [], []
@@ -223,6 +221,9 @@ def main(cfg: DictConfig) -> dict:
     config = OmegaConf.to_container(cfg, resolve=True)
     try:
         validate(config, sections=["scenario"])
+        if config["compile"] not in (None, True, False, "auto"):
+            raise ConfigError(f"config key compile is {config['compile']!r}; "
+                              "choose true, false, auto or null (the run's trainer.compile)")
         return evaluate(config, Path(HydraConfig.get().runtime.output_dir))
     except (CheckpointError, ConfigError) as exc:
         raise SystemExit(f"error: {exc}") from None

@@ -33,7 +33,8 @@ from .plant import Plant
 from .reference import Reference
 
 __all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
-           "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling", "estimate_step_memory", "choose_checkpoint_every"]
+           "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling",
+           "estimate_step_memory", "choose_checkpoint_every"]
 
 
 class SimulationError(FloatingPointError):
@@ -83,7 +84,8 @@ class Timing:
             raise ValueError(f"control period control_dt must be a positive number of seconds, got {self.control_dt}")
         ratio = self.control_dt / self.dt
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
-            raise ValueError(f"control period {self.control_dt} s is not a whole multiple of the integration step {self.dt} s")
+            raise ValueError(f"control period {self.control_dt} s is not a whole multiple of the integration step "
+                             f"{self.dt} s")
         object.__setattr__(self, "dt", float(self.dt))
         object.__setattr__(self, "control_dt", float(self.control_dt))
 
@@ -113,7 +115,8 @@ class StepInputs(NamedTuple):
     def at(self, k: int) -> "StepInputs":
         """Interval k of stacked inputs."""
         pick = lambda x: None if x is None else x[k]  # noqa: E731
-        return StepInputs(tuple(r[k] for r in self.ref), pick(self.noise_q), pick(self.noise_qd), pick(self.disturbance))
+        return StepInputs(tuple(r[k] for r in self.ref), pick(self.noise_q), pick(self.noise_qd),
+                          pick(self.disturbance))
 
 
 class Record(NamedTuple):
@@ -196,7 +199,7 @@ COMPILE_OPTIONS = {
     "chunk": 4,  # control steps per compiled chunk (K)
     "cpp_wrapper_on_cpu": True,
     "recompile_limit": 64,  # one graph per controller type x plant structure x shape
-    "auto_min_steps": 50_000,  # compile="auto" on the CPU: from this many control steps of one structure a cold compile pays
+    "auto_min_steps": 50_000,  # compile="auto" on the CPU: steps of one structure from which a cold compile pays
 }
 COMPILE_MODES = (True, False, "auto")
 _COMPILED: dict = {}  # (device type, backend) -> compiled run_steps
@@ -217,7 +220,10 @@ def worth_compiling(compile, device, control_steps: int) -> bool:
 
 
 def default_cache_dir() -> str:
-    """Where inductor keeps compiled kernels between processes: $TORCHINDUCTOR_CACHE_DIR, else ~/.cache/fnn_torch/inductor."""
+    """Where inductor keeps compiled kernels between processes: ~/.cache/fnn_torch/inductor.
+
+    ``$TORCHINDUCTOR_CACHE_DIR``, when set, wins (``$XDG_CACHE_HOME`` replaces ~/.cache).
+    """
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "fnn_torch", "inductor")
 
@@ -230,7 +236,8 @@ def _compiled_run_steps(device: torch.device):
 
         limit = int(COMPILE_OPTIONS["recompile_limit"])
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, limit)
-        torch._dynamo.config.accumulated_recompile_limit = max(torch._dynamo.config.accumulated_recompile_limit, 4 * limit)
+        dynamo = torch._dynamo.config
+        dynamo.accumulated_recompile_limit = max(dynamo.accumulated_recompile_limit, 4 * limit)
         backend = COMPILE_OPTIONS["backend"]
         options = None
         if backend == "inductor" and device.type == "cpu" and COMPILE_OPTIONS["cpp_wrapper_on_cpu"]:
@@ -256,7 +263,8 @@ def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: Ste
     """
     seen: dict[tuple, int] = {}
     grad = lambda x: None if x is None else x.detach().clone().requires_grad_(x.is_floating_point())  # noqa: E731
-    state = LoopState(grad(state.q), grad(state.qd), {k: grad(v) for k, v in state.controller.items()}, grad(state.encoder))
+    state = LoopState(grad(state.q), grad(state.qd), {k: grad(v) for k, v in state.controller.items()},
+                      grad(state.encoder))
 
     def pack(t):
         if isinstance(t, torch.Tensor):
@@ -280,8 +288,9 @@ RECORD_FACTOR = 2.0
 def choose_checkpoint_every(T: int, step_bytes: int, state_bytes: int, record_bytes: int, budget: int) -> int | None:
     """The longest checkpoint segment (control steps) whose backward fits ``budget`` bytes; None = no checkpointing.
 
-    Peak ≈ records (T · record_bytes · RECORD_FACTOR, kept either way) + segment boundaries (T / K · state_bytes) + one
-    segment's graph recomputed in the backward, with its gradients (K · step_bytes · BACKWARD_FACTOR).
+    Peak ≈ records (T · record_bytes · RECORD_FACTOR, kept either way) + segment boundaries
+    (T / K · state_bytes) + one segment's graph recomputed in the backward, with its gradients
+    (K · step_bytes · BACKWARD_FACTOR).
     """
     step_bytes = math.ceil(step_bytes * BACKWARD_FACTOR)
     fixed = T * math.ceil(record_bytes * RECORD_FACTOR)
@@ -361,7 +370,8 @@ def simulate(
     ref_dt = reference.dt if T > 1 else (control_dt or getattr(controller, "dt", 2e-3))
     control_dt = ref_dt if control_dt is None else control_dt
     if abs(control_dt - ref_dt) > 1e-9 * max(1.0, ref_dt):
-        raise ValueError(f"control_dt = {control_dt} s but the reference is sampled every {ref_dt} s; sample the reference at the control period")
+        raise ValueError(f"control_dt = {control_dt} s but the reference is sampled every {ref_dt} s; "
+                         "sample the reference at the control period")
     timing = Timing(dt, control_dt)
     ctrl_dt = getattr(controller, "dt", timing.control_dt)
     if abs(ctrl_dt - timing.control_dt) > 1e-9:
@@ -376,7 +386,8 @@ def simulate(
         raise ValueError(f"plant batch shape {tuple(plant_batch)} does not match the reference batch ({B},)")
     dtype, device = robot.dtype, robot.device
     if reference.q.dtype != dtype or reference.q.device != device:
-        raise ValueError(f"reference is {reference.q.dtype} on {reference.q.device} but the plant is {dtype} on {device}")
+        raise ValueError(f"reference is {reference.q.dtype} on {reference.q.device} "
+                         f"but the plant is {dtype} on {device}")
 
     q = reference.q[0] if q0 is None else q0
     qd = reference.qd[0] if qd0 is None else qd0
@@ -386,7 +397,8 @@ def simulate(
 
     # Everything random or time-varying is drawn up front: reproducible, and checkpoint-safe.
     gen = torch.Generator().manual_seed(int(seed))
-    noise = lambda std: (torch.randn(T, B, n, generator=gen, dtype=torch.float64) * std).to(dtype=dtype, device=device)  # noqa: E731
+    def noise(std):  # drawn in float64 on the CPU: one seed, one noise sequence on every device and dtype
+        return (torch.randn(T, B, n, generator=gen, dtype=torch.float64) * std).to(dtype=dtype, device=device)
     noise_q = noise(plant.sensor_noise) if plant.sensor_noise > 0 else None
     noise_qd = noise(plant.velocity_noise) if plant.velocity_noise > 0 else None
     disturbance = None
@@ -434,7 +446,8 @@ class _Runner:
     """Runs a segment as chunks of K control steps, compiled (``compile=True``) or eager; the remainder eager."""
 
     def __init__(self, plant, controller, timing, integrator, friction, compile: bool, chunk: int):
-        self.plant, self.controller, self.timing, self.integrator, self.friction = plant, controller, timing, integrator, friction
+        self.plant, self.controller, self.timing = plant, controller, timing
+        self.integrator, self.friction = integrator, friction
         self.compile, self.chunk = compile, chunk
 
     def eager(self, state, inputs):
@@ -476,7 +489,8 @@ class _Runner:
 
 def _slice(inputs: StepInputs, k0: int, k1: int) -> StepInputs:
     cut = lambda x: None if x is None else x[k0:k1]  # noqa: E731
-    return StepInputs(tuple(r[k0:k1] for r in inputs.ref), cut(inputs.noise_q), cut(inputs.noise_qd), cut(inputs.disturbance))
+    return StepInputs(tuple(r[k0:k1] for r in inputs.ref), cut(inputs.noise_q), cut(inputs.noise_qd),
+                      cut(inputs.disturbance))
 
 
 def _detach(state: LoopState) -> LoopState:

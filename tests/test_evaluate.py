@@ -142,6 +142,7 @@ def evaluations(request, run_dir, prepared, tmp_path_factory):
         "missing_both": ["horizon=0.2"],
         "missing_run_dir": [f"run_dir={root / 'no_such_run'}", "horizon=0.2"],
         "missing_checkpoint": [f"checkpoint={root / 'no_such.pt'}", "horizon=0.2"],
+        "bad_compile": [f"run_dir={run_dir}", "horizon=0.2", "compile=yes"],
     }
     wanted = {job for item in request.session.items if item.path == request.path
               for job in getattr(getattr(item, "function", None), "evaluations", ())}
@@ -408,8 +409,9 @@ def test_load_checkpoint_for_another_robot_or_kind(run_dir):
     ("missing_both", "run_dir="),
     ("missing_run_dir", "no_such_run"),
     ("missing_checkpoint", "no_such.pt"),
+    ("bad_compile", "config key compile is 'yes'; choose true, false, auto or null"),
 ])
-@uses("missing_both", "missing_run_dir", "missing_checkpoint")
+@uses("missing_both", "missing_run_dir", "missing_checkpoint", "bad_compile")
 def test_missing_inputs_give_a_clear_error(evaluations, case, expected):
     msg = failed(evaluations, case)
     assert msg.lstrip().startswith("error:") or "\nerror:" in msg, msg

@@ -251,8 +251,8 @@ def test_estimate_step_memory_scales_with_batch(two_link):
         state = LoopState(z, z, pid.init_state((B,)), None)
         return estimate_step_memory(plant, pid, state, StepInputs((z, z, z)), timing, "rk4")
 
-    small, large = bytes_at(64), bytes_at(4096)
-    assert small > 0 and 40 < large / small < 70  # O(B): graph tensors, plus a few batch-free constants
+    small, large = bytes_at(8), bytes_at(128)  # both below the large-batch layouts' thresholds
+    assert small > 0 and 10 < large / small < 17  # O(B): graph tensors, plus a few batch-free constants
 
 
 def test_memory_budget_picks_checkpointing_and_keeps_gradients(two_link, monkeypatch):

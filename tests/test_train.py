@@ -309,6 +309,9 @@ def default_config() -> dict:
     pytest.param(lambda c: _set(c, "controller.name", "lqr"), "controller.name", id="unknown-controller"),
     pytest.param(lambda c: _set(c, "sed", 1), "sed", id="unknown-top-level-key"),
     pytest.param(lambda c: _delete(c, "seed"), "seed", id="missing-top-level-key"),
+    pytest.param(lambda c: _set(c, "trainer.compile", "yes"), "trainer.compile", id="compile-not-a-mode"),
+    pytest.param(lambda c: _set(c, "trainer.memory_budget_gb", -1.0), "trainer.memory_budget_gb", id="negative-memory-budget"),
+    pytest.param(lambda c: _set(c, "trainer.memory_budget_gb", float("inf")), "trainer.memory_budget_gb", id="infinite-memory-budget"),
 ])
 def test_validate_names_the_bad_key(default_config, edit, key):
     config = copy.deepcopy(default_config)

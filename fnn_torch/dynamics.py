@@ -11,7 +11,7 @@ Conventions
 * Spatial vectors are angular-first, ``(ω, v)`` for motion and ``(n, f)`` for force, in the
   coordinates of the body they belong to; ``v`` is the velocity of the body-fixed point at the
   body frame's origin. The small-batch algorithms use 6-vectors and 6x6 transforms (layout
-  below); the wide RNEA keeps the two 3-vector halves as separate tensors.
+  below); the wide RNEA and ABA keep the two 3-vector halves as separate tensors.
 * ``R_i``, ``p_i``: orientation and origin of body i's frame in its parent's frame, so the
   motion transform parent → child is ``ω_i = R_iᵀ ω_λ``, ``v_i = R_iᵀ (v_λ + ω_λ × p_i)`` and the
   force transform child → parent is ``f_λ = R_i f_i``, ``n_λ = R_i n_i + p_i × R_i f_i``.
@@ -479,12 +479,22 @@ def mass_matrix(robot: RobotModel, q: torch.Tensor, *, check: bool = True) -> to
 # ---------------------------------------------------------------------------------------------
 # ABA (RBDA §7.3)
 # ---------------------------------------------------------------------------------------------
+_WIDE_ABA_BATCH = 512  # batch size from which the component-first ABA is faster (2-core CPU, 1 thread: ~400-500 two_link and puma560)
+
+
 def _aba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
-    """Articulated-body algorithm (RBDA §7.3, Table 7.1) in the 6D layout: its three passes take
-    one to a dozen fused products per body, the rest is done for all bodies at once."""
+    """Articulated-body algorithm (RBDA §7.3, Table 7.1); two layouts of the same recursion, chosen by batch size."""
+    batch = _batch_shape(robot, q, qd, tau)
+    if batch.numel() >= _WIDE_ABA_BATCH:
+        return _aba_wide(robot, q, qd, tau, batch)
+    return _aba_narrow(robot, q, qd, tau, batch)
+
+
+def _aba_narrow(robot: RobotModel, q, qd, tau, batch: torch.Size) -> torch.Tensor:
+    """ABA in the 6D layout, for small batches: its three passes take one to a dozen fused
+    products per body, the rest is done for all bodies at once."""
     J = _joints(robot)
     n = J.n
-    batch = _batch_shape(robot, q, qd, tau)
     B = batch.numel()
     q4, qd4, tau4 = (_body_first(x, batch) for x in (q, qd, tau))  # (n, B, 1, 1)
     I, It = _spatial_inertia(robot, batch)
@@ -520,6 +530,152 @@ def _aba(robot: RobotModel, q, qd, tau) -> torch.Tensor:
         if J.has_children[i]:
             a[i] = torch.addcmul(ai, J.Si[i], qdd[i])  # a = a' + S q̈
     return torch.cat(qdd, -1).reshape(*batch, n)  # (B, 1, n) -> (..., n)
+
+
+def _mv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """M x in the component-first layout, M (3, 3, B'), x (3, B) -> (3, B) (one product and one
+    sum: the ABA's many small steps are bound by the number of operations up to batch ~1000)."""
+    return (M * x).sum(1)
+
+
+def _mtv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mᵀ x in the component-first layout."""
+    return (M * x[:, None]).sum(0)
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a × b in the component-first layout, (3, B)."""
+    return torch.linalg.cross(a, b, dim=0)
+
+
+def _mm3(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """X Y of 3x3 blocks in the component-first layout, (3, 3, B) or constants (3, 3, 1)."""
+    return (X.unsqueeze(2) * Y.unsqueeze(0)).sum(1)
+
+
+def _mm3_t(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """X Yᵀ of 3x3 blocks in the component-first layout."""
+    return (X.unsqueeze(1) * Y.unsqueeze(0)).sum(2)
+
+
+def _skew3(p: torch.Tensor) -> torch.Tensor:
+    """[p]× (3, 3, B) of p (3, B)."""
+    z = torch.zeros_like(p[0])
+    return torch.stack([z, -p[2], p[1], p[2], z, -p[0], -p[1], p[0], z]).unflatten(0, (3, 3))
+
+
+def _inertia_to_parent(R, Px, A, Bm, C):
+    """Xᵀ I X for I = [A Bm; Bmᵀ C] and X = [Rᵀ 0; -Rᵀ[p]× Rᵀ], as the blocks (A'', B'', C'').
+
+    With A' = R A Rᵀ etc. (rotation to the parent's axes) and P = [p]× (shift to its origin):
+    A'' = A' + P B'ᵀ + (P B'ᵀ)ᵀ - P C' P, B'' = B' + P C', C'' = C'."""
+    A1, B1, C1 = (_mm3_t(_mm3(R, x), R) for x in (A, Bm, C))
+    Q = _mm3(Px, C1)
+    PBt = _mm3_t(Px, B1)
+    return (PBt + PBt.transpose(0, 1) - _mm3(Q, Px)) + A1, B1 + Q, C1
+
+
+def _aba_wide(robot: RobotModel, q, qd, tau, batch: torch.Size) -> torch.Tensor:
+    """ABA with every spatial quantity in the component-first layout of :func:`_rnea_wide`:
+    motion and force vectors as two (3, B) halves, articulated inertias I^A = [A B; Bᵀ C] as
+    three (3, 3, B) blocks, X_iᵀ I^a X_i as a rotation and a shift of the blocks. Many large
+    elementwise kernels instead of tiny 6x6 batched matmuls (faster than the 6D layout from about
+    batch 500 on, 2x at batch 1024-4096)."""
+    J = _joints(robot)
+    n = J.n
+    flat = lambda x: x.expand(*batch, n).reshape(-1, n).T  # (n, B)
+    qf = flat(q)
+    qs, qds, taus = qf.unbind(0), flat(qd).unbind(0), flat(tau).unbind(0)
+    sin_q, cos_q = torch.sin(qf).unbind(0), torch.cos(qf).unbind(0)
+    arms = robot.armature.unbind(-1) if robot.armature.dim() == 1 else flat(robot.armature).unbind(0)
+    m, Hx, Io = _rnea_inertia3(robot, batch)
+    eye = torch.eye(3, dtype=qf.dtype, device=qf.device).unsqueeze(-1)  # (3, 3, 1)
+    g0 = -robot.gravity.unsqueeze(-1)  # a_0 = (0, -g), linear half (3, 1)
+    pose, vel, c, IA, pA = [None] * n, [None] * n, [None] * n, [None] * n, [None] * n
+    # pass 1: v_i = X_i v_λ + S_i q̇_i, c_i = v_i × S_i q̇_i, I^A_i = I_i, p^A_i = v_i ×* I_i v_i
+    for i, lam in enumerate(J.parents):
+        _, Px, a = J.K3[i]
+        R0, R1, R2 = J.R3[i]
+        if J.prismatic[i]:  # p(q) = p_tree + R_tree a q
+            R, Px = R0, _skew3(torch.addcmul(J.p3[i][0], J.p3[i][1], qs[i]))
+        else:  # R = R0 + sin q R1 + cos q R2 (Rodrigues)
+            R = torch.addcmul(torch.addcmul(R0, sin_q[i], R1), cos_q[i], R2)
+        sq = a * qds[i]  # S q̇ along the axis, (3, B)
+        if lam < 0:  # base at rest: v = S q̇, c = 0
+            w, v = (torch.zeros_like(sq), sq) if J.prismatic[i] else (sq, torch.zeros_like(sq))
+        else:  # ω = Rᵀ ω_λ, v = Rᵀ (v_λ + ω_λ × p) with ω_λ × p = -[p]× ω_λ
+            w0, v0 = vel[lam]
+            w, v = _mtv(R, w0), _mtv(R, v0 - _mv(Px, w0))
+            if J.prismatic[i]:
+                v = v + sq
+                c[i] = (None, _cross(w, sq))  # (0, ω × S q̇)
+            else:
+                w = w + sq
+                c[i] = (_cross(w, sq), _cross(v, sq))  # (ω × S q̇, v × S q̇)
+        # p^A = v ×* I v with I (ω, v) = (I_o ω + h × v, m v - h × ω)
+        hn = _mv(Io[i], w) + _mv(Hx[i], v)
+        hf = m[i] * v - _mv(Hx[i], w)
+        pose[i], vel[i] = (R, Px), (w, v)
+        pA[i] = [_cross(w, hn) + _cross(v, hf), _cross(w, hf)]
+        IA[i] = [Io[i], Hx[i], m[i] * eye]
+    # pass 2, leaves inwards: U = I^A S, D = Sᵀ U (+ armature), u = τ - Sᵀ p^A
+    UD, uD = [None] * n, [None] * n  # D⁻¹ U_i (two (3, B') halves) and D⁻¹ u_i (B,)
+    for i in reversed(range(n)):
+        A, Bm, C = IA[i]
+        a = J.K3[i][2]
+        if J.prismatic[i]:  # S = (0, a)
+            Ut, Ub = _mv(Bm, a), _mv(C, a)
+            D = (a * Ub).sum(0) + arms[i]
+            u = taus[i] - (a * pA[i][1]).sum(0)
+        else:  # S = (a, 0)
+            Ut, Ub = _mv(A, a), _mtv(Bm, a)
+            D = (a * Ut).sum(0) + arms[i]
+            u = taus[i] - (a * pA[i][0]).sum(0)
+        UD[i], uD[i] = (Ut / D, Ub / D), u / D
+        lam = J.parents[i]
+        if lam >= 0:
+            # I^a = I^A - U D⁻¹ Uᵀ
+            UDt, UDb = UD[i]
+            A = torch.addcmul(A, Ut[:, None], UDt[None], value=-1)
+            Bm = torch.addcmul(Bm, Ut[:, None], UDb[None], value=-1)
+            C = torch.addcmul(C, Ub[:, None], UDb[None], value=-1)
+            # p^a = p^A + I^a c + U D⁻¹ u
+            cw, cv = c[i]
+            pn = torch.addcmul(pA[i][0] + _mv(Bm, cv), Ut, uD[i])
+            pf = torch.addcmul(pA[i][1] + _mv(C, cv), Ub, uD[i])
+            if cw is not None:
+                pn, pf = pn + _mv(A, cw), pf + _mtv(Bm, cw)
+            # I^A_λ += Xᵀ I^a X; p^A_λ += Xᵀ p^a = (R n + p × R f, R f)
+            R, Px = pose[i]
+            for k, x in enumerate(_inertia_to_parent(R, Px, A, Bm, C)):
+                IA[lam][k] = IA[lam][k] + x
+            Rf = _mv(R, pf)
+            pA[lam][0] = pA[lam][0] + _mv(R, pn) + _mv(Px, Rf)
+            pA[lam][1] = pA[lam][1] + Rf
+    # pass 3, base outwards: a' = X a_λ + c, q̈ = D⁻¹ (u - Uᵀ a'), a = a' + S q̈
+    acc, qdd = [None] * n, [None] * n
+    for i, lam in enumerate(J.parents):
+        R, Px = pose[i]
+        a = J.K3[i][2]
+        UDt, UDb = UD[i]
+        if lam < 0:  # a_0 = (0, -g), c = 0
+            dw, dv = None, _mtv(R, g0)
+            qdd[i] = uD[i] - (UDb * dv).sum(0)
+        else:
+            dw0, dv0 = acc[lam]
+            cw, cv = c[i]
+            dw, dv = _mtv(R, dw0), _mtv(R, dv0 - _mv(Px, dw0)) + cv
+            if cw is not None:
+                dw = dw + cw
+            qdd[i] = uD[i] - (UDt * dw).sum(0) - (UDb * dv).sum(0)
+        if J.has_children[i]:
+            if J.prismatic[i]:
+                dv = torch.addcmul(dv, a, qdd[i])
+                dw = torch.zeros_like(dv) if dw is None else dw
+            else:
+                dw = a * qdd[i] if dw is None else torch.addcmul(dw, a, qdd[i])
+            acc[i] = (dw, dv)
+    return torch.stack(qdd, -1).reshape(*batch, n)
 
 
 def _fd_crba(robot: RobotModel, q, qd, tau) -> torch.Tensor:

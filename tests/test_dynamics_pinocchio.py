@@ -188,6 +188,7 @@ def rnea_layout(request):
     (used from ``D._WIDE_BATCH`` samples on); forcing the threshold makes small tests take either."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(D, "_WIDE_BATCH", 1 if request.param == "wide" else 10**12)
+        mp.setattr(D, "_WIDE_ABA_BATCH", 1 if request.param == "wide" else 10**12)
         yield request.param
 
 

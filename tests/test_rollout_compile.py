@@ -164,13 +164,15 @@ def _fnn(robot, mode, dof):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, mode", [("one_link", "servo"), ("two_link", "torque"), ("two_link", "servo"), ("puma560", "torque")])
-def test_compiled_equals_eager_builtins(name, mode):
+@pytest.mark.parametrize("name, mode, integrator", [("one_link", "servo", "rk4"), ("two_link", "torque", "rk4"),
+                                                    ("two_link", "servo", "rk4"), ("puma560", "torque", "semi_implicit")])
+def test_compiled_equals_eager_builtins(name, mode, integrator):
+    """RK4 with two substeps on the small arms; the 6-joint arm semi-implicit (an RK4 chunk of it compiles for >10 min)."""
     robot = load_robot(name)
     plant = make_plant(robot, mode)
     ctrl, params = _fnn(robot, mode, robot.dof)
     ref = sine(time_grid(0.03, 2e-3), batch=2, dof=robot.dof, amplitude=0.05, omega=2.0)
-    _assert_compiled_equals_eager(plant, ctrl, ref, params, chunk=4, dt=1e-3, integrator="rk4")
+    _assert_compiled_equals_eager(plant, ctrl, ref, params, chunk=4, dt=1e-3, integrator=integrator)
 
 
 @pytest.mark.slow

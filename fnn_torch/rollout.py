@@ -203,6 +203,8 @@ COMPILE_OPTIONS = {
 }
 COMPILE_MODES = (True, False, "auto")
 _COMPILED: dict = {}  # (device type, backend) -> compiled run_steps
+# Raised inside a checkpointed segment's recomputation once it has what the backward needs (torch's early stop).
+_STOP_RECOMPUTATION = getattr(torch.utils.checkpoint, "_StopRecomputationError", ())
 _COMPILE_FAILED: set = set()  # structures whose compilation failed once (eager from then on)
 
 
@@ -459,6 +461,8 @@ class _Runner:
             fn = _compiled_run_steps(state.q.device)
             try:
                 return fn(self.plant, self.controller, state, inputs, self.timing, self.integrator, self.friction)
+            except _STOP_RECOMPUTATION:  # checkpointing's early stop of a recomputation: control flow, not a failure
+                raise
             except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to the same eager code
                 _COMPILE_FAILED.add(key)
                 first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]

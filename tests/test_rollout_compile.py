@@ -148,12 +148,15 @@ def _assert_compiled_equals_eager(plant, ctrl, ref, params, chunk, **kw):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
 
 
-def test_compiled_equals_eager_two_link_pid(two_link):
-    """The default suite's compiled case: forward and gradients through 2-step compiled chunks."""
+@pytest.mark.parametrize("segments", [{}, {"checkpoint_every": 6}, {"truncate_every": 8}], ids=["plain", "checkpointed", "truncated"])
+def test_compiled_equals_eager_two_link_pid(two_link, segments):
+    """The default suite's compiled case: forward and gradients through 2-step compiled chunks, one graph for
+    all three (checkpointing recomputes through the compiled chunks, with torch's early stop)."""
     plant = make_plant(two_link, "torque")
     pid = _pid()
     ref = sine(time_grid(0.04, 2e-3), batch=2, dof=2, amplitude=0.1, omega=3.0)
-    _assert_compiled_equals_eager(plant, pid, ref, list(pid.parameters()), chunk=2, dt=2e-3, integrator="semi_implicit")
+    _assert_compiled_equals_eager(plant, pid, ref, list(pid.parameters()), chunk=2, dt=2e-3, integrator="semi_implicit",
+                                  **segments)
 
 
 def _fnn(robot, mode, dof):

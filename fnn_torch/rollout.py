@@ -263,6 +263,11 @@ def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: Ste
 
     The probe's state requires grad, as every state after the first does in a training rollout.
     """
+    return _probe_step(plant, controller, state, inputs, timing, integrator, friction)[0]
+
+
+def _probe_step(plant, controller, state, inputs, timing, integrator, friction) -> tuple[int, Record]:
+    """(saved bytes of one control step, its record), from one eager step under saved-tensor hooks."""
     seen: dict[tuple, int] = {}
     grad = lambda x: None if x is None else x.detach().clone().requires_grad_(x.is_floating_point())  # noqa: E731
     state = LoopState(grad(state.q), grad(state.qd), {k: grad(v) for k, v in state.controller.items()},
@@ -275,8 +280,8 @@ def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: Ste
         return t
 
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        control_step(plant, controller, state, inputs, timing, integrator, friction)
-    return sum(seen.values())
+        _, record = control_step(plant, controller, state, inputs, timing, integrator, friction)
+    return sum(seen.values()), record
 
 
 # The backward of a segment holds its recomputed graph and, beside it, the gradients flowing through
@@ -414,8 +419,7 @@ def simulate(
                       q.to(dtype) if plant.backlash > 0 else None)
 
     if memory_budget is not None and checkpoint_every is None and torch.is_grad_enabled():
-        step_bytes = estimate_step_memory(plant, controller, state, inputs.at(0), timing, integrator, friction)
-        _, rec = control_step(plant, controller, state, inputs.at(0), timing, integrator, friction)
+        step_bytes, rec = _probe_step(plant, controller, state, inputs.at(0), timing, integrator, friction)
         seg = truncate_every or T
         checkpoint_every = choose_checkpoint_every(seg, step_bytes, _nbytes(state), _nbytes(rec), int(memory_budget))
 

@@ -30,7 +30,7 @@ from fnn_torch.config import (ConfigError, build_baseline, build_fnn_controller,
                               dtype_of, pid_feedback, validate)
 from fnn_torch.evaluation import evaluate_scenario, format_table, scenario_reference, trajectory_metrics
 from fnn_torch.plant import randomize_plant
-from fnn_torch.rollout import simulate
+from fnn_torch.rollout import COMPILE_MODES, simulate
 from fnn_torch.serialization import controller_from_dict
 
 CONF = Path(__file__).resolve().parent / "conf"
@@ -221,7 +221,7 @@ def main(cfg: DictConfig) -> dict:
     config = OmegaConf.to_container(cfg, resolve=True)
     try:
         validate(config, sections=["scenario"])
-        if config["compile"] not in (None, True, False, "auto"):
+        if config["compile"] is not None and config["compile"] not in COMPILE_MODES:
             raise ConfigError(f"config key compile is {config['compile']!r}; "
                               "choose true, false, auto or null (the run's trainer.compile)")
         return evaluate(config, Path(HydraConfig.get().runtime.output_dir))

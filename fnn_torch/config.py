@@ -22,6 +22,7 @@ from .fuzzy import FNGS
 from .plant import Plant, PlantRandomization, make_plant
 from .proposed import FNNController
 from .robot import RobotModel, load_robot
+from .rollout import COMPILE_MODES
 
 __all__ = ["ConfigError", "validate", "build_robot", "build_plant", "build_scenario", "build_randomization",
            "build_ffnn", "build_fngs", "build_pid", "build_baseline", "build_fnn_controller", "pid_feedback", "dtype_of",
@@ -122,7 +123,7 @@ def validate(cfg: dict, sections=None) -> dict:
         _check(cfg[name], SCHEMA[name], name)
     trainer = cfg.get("trainer") if (sections is None or "trainer" in sections) else None
     if trainer is not None:
-        if trainer.get("compile", False) not in (True, False, "auto"):
+        if trainer.get("compile", False) not in COMPILE_MODES:
             raise ConfigError(f"config key trainer.compile is {trainer['compile']!r}; choose true, false or auto")
         budget = trainer.get("memory_budget_gb")
         if budget is not None and not (budget > 0 and math.isfinite(budget)):

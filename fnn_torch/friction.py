@@ -67,8 +67,6 @@ def friction_torque(models: tuple[str, ...], qd: torch.Tensor, params: FrictionP
     """Sum of the named models' friction torques (..., n); zero when ``models`` is empty."""
     if not models:
         return torch.zeros_like(qd)
-    if models == ("viscous", "coulomb"):  # the default pair as one expression: F_v q̇ + F_c sign(q̇)
-        return torch.addcmul(params.viscous * qd, params.coulomb, _smooth_sign(qd, params.eps))
     total = FRICTION_MODELS[models[0]](qd, params)
     for name in models[1:]:
         total = total + FRICTION_MODELS[name](qd, params)

@@ -164,8 +164,8 @@ class FNGS(nn.Module):
     def strengths(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
         """Layer C: normalised rule strengths μ̄ (..., n, 9), eq. 18-19.
 
-        μ_i = A_i1(e_p) A_i2(e_v) (i = 3 i1 + i2) and μ̄_i = μ_i / Σ_k μ_k, evaluated as a softmax of
-        log μ_i = log A_i1 + log A_i2 — the same numbers, without underflow for large errors.
+        μ_i = A_i1(e_p) A_i2(e_v) (i = 3 i1 + i2) and μ̄_i = μ_i / Σ_k μ_k, evaluated as the product of
+        each input's softmax of log A — the same numbers, without underflow for large errors.
         """
         logA = self.log_memberships(e_p, e_v)
         # The rules are the product grid of the two inputs' sets, so the normalisation factorises:

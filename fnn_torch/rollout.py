@@ -236,9 +236,8 @@ def _compiled_run_steps(device: torch.device):
         os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
         import torch._dynamo
 
-        limit = int(COMPILE_OPTIONS["recompile_limit"])
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, limit)
-        dynamo = torch._dynamo.config
+        limit, dynamo = int(COMPILE_OPTIONS["recompile_limit"]), torch._dynamo.config
+        dynamo.recompile_limit = max(dynamo.recompile_limit, limit)
         dynamo.accumulated_recompile_limit = max(dynamo.accumulated_recompile_limit, 4 * limit)
         backend = COMPILE_OPTIONS["backend"]
         options = None
@@ -362,8 +361,6 @@ def simulate(
     :func:`worth_compiling` for this rollout's length. ``seed`` draws the sensor noise.
     """
     get_integrator(integrator)
-    if compile not in COMPILE_MODES:
-        raise ValueError(f"compile must be true, false or 'auto', got {compile!r}")
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.reference.Reference, got {type(reference).__name__}")
     robot = plant.robot
@@ -372,8 +369,6 @@ def simulate(
         raise ValueError(f"reference has {n} joints but the plant {robot.name!r} has {plant.dof}")
     if getattr(controller, "dof", n) != n:
         raise ValueError(f"controller has {controller.dof} joints but the plant {robot.name!r} has {n}")
-    if not (isinstance(dt, (int, float)) and dt > 0 and math.isfinite(dt)):
-        raise ValueError(f"integration step dt must be a positive number of seconds, got {dt}")
     ref_dt = reference.dt if T > 1 else (control_dt or getattr(controller, "dt", 2e-3))
     control_dt = ref_dt if control_dt is None else control_dt
     if abs(control_dt - ref_dt) > 1e-9 * max(1.0, ref_dt):
@@ -395,6 +390,7 @@ def simulate(
     if reference.q.dtype != dtype or reference.q.device != device:
         raise ValueError(f"reference is {reference.q.dtype} on {reference.q.device} "
                          f"but the plant is {dtype} on {device}")
+    compile = worth_compiling(compile, device, T)
 
     q = reference.q[0] if q0 is None else q0
     qd = reference.qd[0] if qd0 is None else qd0
@@ -423,7 +419,6 @@ def simulate(
         seg = truncate_every or T
         checkpoint_every = choose_checkpoint_every(seg, step_bytes, _nbytes(state), _nbytes(rec), int(memory_budget))
 
-    compile = worth_compiling(compile, device, T)
     runner = _Runner(plant, controller, timing, integrator, friction, compile, chunk or int(COMPILE_OPTIONS["chunk"]))
     records = []
     k = 0

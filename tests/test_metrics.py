@@ -11,6 +11,15 @@
 * Tracking and effort metrics against integrals of sines and constants over whole periods;
   saturation fraction of a signal held at its limit a known fraction of the time; the coupling
   index formula; ``summarize`` (per-joint lists, batch mean, NaN-aware, private keys dropped).
+* Reversal metrics on a 1 Hz sine reference: an error bump E0 cos²(π(t − t*)/2w) confined to the ±w windows
+  around the analytic peaks t* = 1/4 + k/2 s gives reversal RMSE E0 √(3/8) and max E0 cos²(π dt/4w), the plain
+  RMSE E0 √(3/8 · 8w/H), and an error in mid-stroke leaves them unchanged; the window set against one built from
+  the analytic instants (a reversal between samples, on a sample, through a dwell; a pause without reversal is
+  none); NaN for steps, ramps, constants; batch == loop.
+* Phase lag against closed forms: r = A sin ωt and y = A sin ω(t − τ0) for τ0 on and off the sample grid, of
+  both signs (float64 and float32); an attenuated, offset copy; the steady state of a first-order lag,
+  atan(ωτ)/ω; a shifted non-periodic bump; a start-up transient does not move the answer by a period; NaN for a
+  constant reference or response; ``max_lag`` bounds the answer; batch == loop.
 
 Sampled step metrics resolve times to one sample: a first crossing is the first sample at or past
 the level, the settling instant the first sample after the last one outside the band, so times are
@@ -324,3 +333,201 @@ def test_metrics_summarize_from_a_batched_trajectory():
     for name, v in out.items():
         assert len(v) == 3
         assert v == pytest.approx(values[name].mean(0).tolist(), rel=1e-12)
+
+
+# -- reversal error --------------------------------------------------------------------------------
+HZ = 2 * math.pi  # rad/s, the 1 Hz sine of the paper's experiment
+W = 0.05  # s, the default reversal half-window
+
+
+def window_mask(t, spans, w):
+    """Samples with t within w of one of the analytic reversal spans [a, b] (a = b for an instant)."""
+    near = torch.zeros_like(t, dtype=torch.bool)
+    for a, b in spans:
+        near |= (t >= a - w) & (t <= b + w)
+    return near
+
+
+def test_reversal_error_of_an_error_confined_to_the_reversal_windows():
+    E0, dt, horizon = 0.01, 1e-3, 2.0
+    t = (torch.arange(round(horizon / dt), dtype=torch.float64) + 0.5) * dt  # peaks fall between samples
+    qd_ref = 0.5 * HZ * torch.cos(HZ * t)  # q_ref = 0.5 sin(2π t): peaks at t* = 0.25, 0.75, 1.25, 1.75 s
+    peaks = [0.25 + 0.5 * k for k in range(4)]
+    bump = torch.zeros_like(t)
+    for tp in peaks:
+        u = t - tp
+        bump += torch.where(u.abs() <= W, E0 * torch.cos(math.pi * u / (2 * W)) ** 2, torch.zeros_like(t))
+    stroke = 0.2 * torch.cos(4 * math.pi * t).clamp_min(0) ** 8  # mid-stroke error, 0 within ±0.125 s of a peak
+    e = torch.stack([bump, bump + stroke], -1)[:, None]  # (T, 1, 2)
+    m = metrics.reversal_error(t, e, qd_ref[:, None, None])
+    assert set(m) == {"reversal_rmse", "reversal_max_error"} and m["reversal_rmse"].shape == (1, 2)
+    # the mean of cos⁴ over a half-period is 3/8; 2W/dt = 100 samples per peak, on a midpoint grid
+    rmse = E0 * math.sqrt(3 / 8)
+    torch.testing.assert_close(m["reversal_rmse"], torch.full((1, 2), rmse, dtype=torch.float64), rtol=1e-12, atol=0)
+    peak = E0 * math.cos(math.pi * dt / (4 * W)) ** 2  # the samples nearest a peak are dt/2 from it
+    torch.testing.assert_close(m["reversal_max_error"], torch.full((1, 2), peak, dtype=torch.float64),
+                               rtol=1e-12, atol=0)
+    plain = metrics.tracking_metrics(t, e)["rmse"]
+    assert float(plain[0, 0]) == pytest.approx(E0 * math.sqrt(3 / 8 * 4 * 2 * W / horizon), rel=1e-12)
+    assert float(plain[0, 0]) < 0.5 * rmse  # the error outside the windows is zero: plain RMSE dilutes it
+    assert float(plain[0, 1]) > 4 * rmse  # the mid-stroke error dominates the plain RMSE, not the reversal one
+    assert metrics.METRIC_UNITS["reversal_rmse"] == metrics.METRIC_UNITS["reversal_max_error"] == "rad"
+
+
+def test_reversal_windows_between_samples_on_a_sample_and_through_a_dwell():
+    gen = torch.Generator().manual_seed(1)
+    dt, w = 1e-3, 0.0505  # w is not a multiple of dt: no sample sits on a window's edge
+    k = torch.arange(2001)
+    t = k.to(torch.float64) * dt
+    e = torch.randn(2001, generator=gen, dtype=torch.float64)
+    # a sine whose peaks fall on samples (q̇_ref ~ 1e-16 there), and its half-sample shift
+    on = torch.cos(HZ * t)
+    off = torch.cos(HZ * (t + 0.3 * dt))
+    # +1, a pause (no reversal), +1, a dwell at rest, −1: one reversal spanning the dwell [1.0, 1.499] s
+    dwell = torch.where(k < 500, 1.0, torch.where(k < 800, 0.0, torch.where(k < 1000, 1.0,
+                        torch.where(k < 1500, 0.0, -1.0)))).to(torch.float64)
+    cases = {
+        "on": (on, [(0.25 + 0.5 * j,) * 2 for j in range(4)]),
+        "off": (off, [(0.25 + 0.5 * j - 0.3 * dt,) * 2 for j in range(4)]),
+        "dwell": (dwell, [(float(t[1000]), float(t[1499]))]),
+    }
+    for name, (qd, spans) in cases.items():
+        near = window_mask(t, spans, w)
+        m = metrics.reversal_error(t, e[:, None], qd[:, None], window=w)
+        assert float(m["reversal_rmse"][0]) == pytest.approx(float(e[near].pow(2).mean().sqrt()), rel=1e-12), name
+        assert float(m["reversal_max_error"][0]) == float(e[near].abs().max()), name
+    assert int(window_mask(t, cases["on"][1], w).sum()) == 4 * 101
+    assert int(window_mask(t, cases["dwell"][1], w).sum()) == 500 + 2 * 50
+
+
+def test_reversal_metrics_are_nan_without_a_reversal():
+    n, dt = 3000, 1e-3
+    t = torch.arange(n, dtype=torch.float64) * dt
+    s = ((t - 1.0) / 0.5).clamp(0, 1)
+    qd = torch.stack([
+        torch.zeros_like(t),  # ideal step (its impulse dropped) or a constant
+        0.5 * 30 * s**2 * (1 - s) ** 2 / 0.5,  # min-jerk smoothed step: q̇ >= 0
+        torch.full_like(t, -0.3),  # a ramp
+        torch.cos(HZ * t),  # a sine: reverses
+    ], -1)[:, None]  # (T, 1, 4)
+    e = torch.full((n, 2, 4), 0.1, dtype=torch.float64)  # (T, B, n), q̇_ref broadcast over the batch
+    m = metrics.reversal_error(t, e, qd)
+    for name, v in m.items():
+        assert v.shape == (2, 4)
+        assert torch.isnan(v[:, :3]).all(), name
+        torch.testing.assert_close(v[:, 3], torch.full((2,), 0.1, dtype=torch.float64), rtol=1e-12, atol=0)
+
+
+def test_reversal_error_batch_equals_loop():
+    gen = torch.Generator().manual_seed(2)
+    t = torch.arange(1500, dtype=torch.float64) * 2e-3
+    omega = torch.tensor([[3.0, 6.3, 9.0], [1.0, 12.0, 4.5]], dtype=torch.float64)  # (B, n) rad/s
+    phase = torch.rand(2, 3, generator=gen, dtype=torch.float64) * 2 * math.pi
+    qd = omega * torch.cos(omega * t[:, None, None] + phase)  # (T, B, n)
+    e = torch.randn(1500, 2, 3, generator=gen, dtype=torch.float64)
+    m = metrics.reversal_error(t, e, qd, window=0.03)
+    for b in range(2):
+        for j in range(3):
+            single = metrics.reversal_error(t, e[:, b, j:j + 1], qd[:, b, j:j + 1], window=0.03)
+            for name, v in single.items():
+                assert v.shape == (1,)
+                torch.testing.assert_close(v[0], m[name][b, j], rtol=1e-13, atol=0)  # summation order only
+    assert torch.isfinite(m["reversal_rmse"]).all()
+
+
+# -- phase lag ---------------------------------------------------------------------------------------
+LAG_TOL = 1e-6  # s; the parabolic refinement of 1 − ρ ≈ ω²δ²/2 is biased by its quartic term, ~1e-7 s here
+
+
+def sine_grid(horizon: float = 5.0, dt: float = 1e-3):
+    return torch.arange(round(horizon / dt) + 1, dtype=torch.float64) * dt
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_phase_lag_of_a_shifted_sine(dtype):
+    A, dt = 0.5, 1e-3
+    t = sine_grid(dt=dt)
+    lags = [0.0123, -0.0377, 0.0004567, -0.0015, 0.25, -0.4, 0.0]  # on and off the 1 ms grid, both signs
+    y = torch.stack([A * torch.sin(HZ * (t - tau)) for tau in lags], -1)  # (T, n)
+    r = A * torch.sin(HZ * t)[:, None]  # (T, 1) broadcast over the joints
+    lag = metrics.phase_lag(t.to(dtype), y.to(dtype), r.to(dtype))["lag"]
+    assert lag.shape == (len(lags),) and lag.dtype == dtype
+    torch.testing.assert_close(lag.double(), torch.tensor(lags, dtype=torch.float64), rtol=0, atol=LAG_TOL)
+    assert metrics.METRIC_UNITS["lag"] == "s"
+
+
+def test_phase_lag_ignores_gain_and_offset():
+    t = sine_grid()
+    r = 0.5 * torch.sin(HZ * t)
+    y = 0.3 * torch.sin(HZ * (t - 0.0123)) + 0.05  # attenuated to 60 %, a steady offset of 0.05 rad
+    assert float(metrics.phase_lag(t, y[:, None], r[:, None])["lag"]) == pytest.approx(0.0123, abs=LAG_TOL)
+
+
+def test_phase_lag_of_a_first_order_lag_is_atan_omega_tau_over_omega():
+    t = sine_grid(horizon=6.0)
+    taus = torch.tensor([0.02, 0.05, 0.1], dtype=torch.float64)  # s, time constants of 1/(τs + 1)
+    wt = HZ * taus
+    # response of ẏ = (r − y)/τ to r = sin ωt from y(0) = 0
+    s, c = torch.sin(HZ * t)[:, None], torch.cos(HZ * t)[:, None]
+    y = (s - wt * c + wt * torch.exp(-t[:, None] / taus)) / (1 + wt**2)
+    steady = t >= 1.0  # at least 10 τ: the transient is below 5e-5 of the amplitude
+    lag = metrics.phase_lag(t[steady], y[steady], torch.sin(HZ * t[steady])[:, None])["lag"]
+    torch.testing.assert_close(lag, torch.atan(wt) / HZ, rtol=0, atol=LAG_TOL)
+
+
+def test_phase_lag_of_a_shifted_bump():
+    t = sine_grid(horizon=4.0)
+    bump = lambda s: torch.exp(-(((s - 2.0) / 0.3) ** 2))  # noqa: E731, not periodic
+    for tau in (0.0573, -0.1234):
+        lag = float(metrics.phase_lag(t, bump(t - tau)[:, None], bump(t)[:, None])["lag"])
+        assert lag == pytest.approx(tau, abs=LAG_TOL)
+
+
+def test_phase_lag_is_the_one_nearest_zero_for_a_periodic_reference():
+    """The default search (a quarter of 5 s) spans more than a period; a response that is still at rest for the
+    first 0.5 s matches the reference best at τ0 + 1 s (that shift leaves the start out), but τ0 is reported."""
+    t = sine_grid()
+    r = 0.5 * torch.sin(HZ * t)
+    y = torch.where(t < 0.5, torch.zeros_like(t), 0.5 * torch.sin(HZ * (t - 0.03)))
+    lag = float(metrics.phase_lag(t, y[:, None], r[:, None])["lag"])
+    assert lag == pytest.approx(0.03, abs=1e-3)  # the missing half period biases it by ~3.5e-4 s
+
+
+def test_phase_lag_is_nan_without_motion_and_bounded_by_max_lag():
+    t = sine_grid(horizon=4.0)
+    moving = 0.5 * torch.sin(HZ * t)
+    still = torch.full_like(t, 0.2)
+    lag = metrics.phase_lag(t, torch.stack([moving, moving, still], -1),
+                            torch.stack([still, moving, moving], -1))["lag"]
+    assert lag.shape == (3,)
+    assert math.isnan(lag[0]) and math.isnan(lag[2])  # the reference, resp. the response, does not move
+    assert abs(float(lag[1])) < 1e-15
+    bump = lambda s: torch.exp(-(((s - 2.0) / 0.3) ** 2))  # noqa: E731
+    bounded = metrics.phase_lag(t, bump(t - 0.3)[:, None], bump(t)[:, None], max_lag=0.1)["lag"]
+    assert float(bounded) == pytest.approx(0.1, abs=1e-12)
+
+
+def test_phase_lag_batch_equals_loop():
+    t = sine_grid(horizon=3.0, dt=2e-3)
+    tau = torch.tensor([[0.011, -0.02, 0.0037], [0.1, -0.0005, 0.05]], dtype=torch.float64)  # (B, n) s
+    omega = torch.tensor([[6.3, 3.0, 10.0], [2.0, 6.3, 4.0]], dtype=torch.float64)  # (B, n) rad/s
+    r = torch.sin(omega * t[:, None, None])  # (T, B, n)
+    y = 0.8 * torch.sin(omega * (t[:, None, None] - tau))
+    lag = metrics.phase_lag(t, y, r)["lag"]
+    assert lag.shape == (2, 3)
+    torch.testing.assert_close(lag, tau, rtol=0, atol=1e-5)  # 2 ms samples, up to 10 rad/s: bias ~ dt³ω²
+    for b in range(2):
+        for j in range(3):
+            single = metrics.phase_lag(t, y[:, b, j:j + 1], r[:, b, j:j + 1])["lag"]
+            torch.testing.assert_close(single[0], lag[b, j], rtol=0, atol=1e-12)
+
+
+def test_reversal_and_lag_reject_bad_arguments():
+    t = sine_grid(horizon=1.0)
+    x = torch.sin(HZ * t)[:, None]
+    with pytest.raises(ValueError, match="window"):
+        metrics.reversal_error(t, x, x, window=0.0)
+    with pytest.raises(ValueError, match="max_lag"):
+        metrics.phase_lag(t, x, x, max_lag=-1.0)
+    with pytest.raises(ValueError, match="time-first"):
+        metrics.phase_lag(t, x[:-1], x)

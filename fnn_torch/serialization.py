@@ -15,10 +15,12 @@ from torch import nn
 from .controllers import TunablePID
 from .ffnn import FFNN
 from .fuzzy import FNGS
+from .fuzzy_pid import FuzzyGainPID
 
 __all__ = ["CONTROLLER_KINDS", "kind_of", "MODEL_ARGS", "controller_to_dict", "controller_from_dict"]
 
-CONTROLLER_KINDS: dict[str, type[nn.Module]] = {"ffnn": FFNN, "fngs": FNGS, "pid": TunablePID}
+CONTROLLER_KINDS: dict[str, type[nn.Module]] = {"ffnn": FFNN, "fngs": FNGS, "pid": TunablePID,
+                                                "fgs_pid": FuzzyGainPID}
 _KIND_OF = {cls: kind for kind, cls in CONTROLLER_KINDS.items()}
 _PLAIN = (str, int, float, bool, type(None))
 
@@ -45,7 +47,7 @@ def kind_of(module: nn.Module) -> str | None:
 
 
 def controller_to_dict(module: nn.Module) -> dict:
-    """``{"kind", "model_args", "state_dict"}`` of an FFNN, FNGS or TunablePID (tensors detached, on CPU)."""
+    """``{"kind", "model_args", "state_dict"}`` of a serializable controller (tensors detached, on CPU)."""
     kind = kind_of(module)
     if kind is None:
         raise ValueError(f"cannot serialize {type(module).__name__}; "
@@ -64,8 +66,11 @@ MODEL_ARGS: dict[str, dict[str, tuple[str, ...]]] = {
              "integral_limit": ("number",), "output_limit": ("number", "None"), "min_width": ("number",)},
     "pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
             "output_limit": ("number", "None")},
+    "fgs_pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
+                "output_limit": ("number", "None"), "defuzzification": ("string",)},
 }
-_REQUIRED_ARGS = {"ffnn": ("dof",), "fngs": ("dof",), "pid": ("dof", "dt", "feedforward")}
+_REQUIRED_ARGS = {"ffnn": ("dof",), "fngs": ("dof",), "pid": ("dof", "dt", "feedforward"),
+                  "fgs_pid": ("dof", "dt", "feedforward")}
 _IS = {
     "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
     "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
@@ -162,7 +167,7 @@ def _first_line(exc: BaseException) -> str:
 
 def _build(cls, args: dict, state: dict) -> nn.Module:
     """Construct ``cls`` from its model_args (gains are placeholders: the state dict overwrites them)."""
-    if cls in (FFNN, FNGS):
+    if cls in (FFNN, FNGS, FuzzyGainPID):
         try:
             return cls(**args)
         except (TypeError, ValueError, RuntimeError) as exc:  # a value the constructor refuses

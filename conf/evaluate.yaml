@@ -6,6 +6,7 @@ defaults:
 
 run_dir: null           # a train run dir (reads .hydra/config.yaml and checkpoints/)
 checkpoint: null        # or one checkpoint file (e.g. <run>/checkpoints/fngs.pt); its run's config is used
+runs: null              # or several runs of one experiment: a sweep dir (train.py -m) or [dirA,dirB,..]
 num_threads: 1          # torch intra-op threads (small-batch rollouts run fastest on one; null = torch's default)
 device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64

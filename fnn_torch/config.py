@@ -251,6 +251,9 @@ def validate_scenario(section: dict, key: str = "scenario") -> dict:
 EVALUATE_TOP_LEVEL = {
     "run_dir": rule(lambda v: v is None or isinstance(v, str), "a train run dir", optional=True),
     "checkpoint": rule(lambda v: v is None or isinstance(v, str), "a checkpoint file", optional=True),
+    "runs": rule(lambda v: (isinstance(v, str) and v != "")
+                 or (isinstance(v, list) and len(v) >= 2 and all(isinstance(x, str) and x for x in v)),
+                 "a sweep dir (train.py -m) or a list of at least 2 train run dirs", optional=True),
     "num_threads": TOP_LEVEL["num_threads"], "device": TOP_LEVEL["device"], "dtype": TOP_LEVEL["dtype"],
     "horizon": positive(optional=True), "dt": positive(optional=True),
     "integrator": one_of(INTEGRATORS, optional=True), "compile": one_of(COMPILE_MODES, optional=True),
@@ -259,12 +262,19 @@ EVALUATE_TOP_LEVEL = {
 
 
 def validate_evaluate(cfg: dict) -> dict:
-    """``evaluate.py``'s own keys (null: the run's value) and its scenario."""
+    """``evaluate.py``'s own keys (null: the run's value) and its scenario.
+
+    One of ``run_dir``, ``checkpoint`` or ``runs`` (several runs of one experiment, differing in seed).
+    """
     cfg = dict(cfg)
     unknown = sorted(set(cfg) - set(EVALUATE_TOP_LEVEL) - {"scenario", "hydra"})
     if unknown:
         raise ConfigError(f"config key {unknown[0]} is unknown; keys: {', '.join([*EVALUATE_TOP_LEVEL, 'scenario'])}")
     _check_top_level(cfg, EVALUATE_TOP_LEVEL)
+    given = [k for k in ("run_dir", "checkpoint", "runs") if cfg[k] is not None]
+    if len(given) > 1:
+        raise ConfigError(f"config keys {' and '.join(f'{k}={cfg[k]!r}' for k in given)} are given together; "
+                          "give one of run_dir (one run), checkpoint (one file) or runs (statistics over seeds)")
     _check_device(cfg["device"])
     cfg["scenario"] = validate_scenario(cfg.get("scenario"))
     return cfg

@@ -174,7 +174,8 @@ def load_controllers(ckpt_dir: Path, exp: Experiment) -> dict:
     if trainable is not None:
         trainable.load_state_dict(trained.state_dict())
     pid = main if spec.is_pid_baseline else module("pid", "pid")
-    return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid)
+    fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
+    return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)
 
 
 def scenario_configs(cfg: dict) -> list[dict]:

@@ -2,7 +2,8 @@
 
 Reads top to bottom: seed, build the arm and plant, stage 1 (FF-NN on the model's inverse
 dynamics, eq. 10-14), stage 2 (FN-GS by back-propagation through the closed loop, eq. 28), the
-PID baseline tuned with the same optimizer, loss and budget, then a closed-loop evaluation table
+PID baseline and the fuzzy gain-scheduled PID (Zhao et al. 1993) tuned with the same optimizer, loss and
+budget, then a closed-loop evaluation table
 on the default scenario (the evaluator's own code path). Every stage is "resume or run": a
 finished stage loads its checkpoint, a stopped one continues where ``last.pt`` left it.
 TensorBoard under ``<run>/tb``, checkpoints under ``<run>/checkpoints``.
@@ -54,9 +55,11 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
     main_name = config["controller"]["name"]
     spec = controller_spec(main_name)
     tune_baseline = not spec.is_pid_baseline  # the plain PID baseline, unless it is the main controller
+    tune_fgs = main_name != "fgs_pid"  # the fuzzy gain-scheduled PID baseline, likewise
     plan = Plan(ffnn=trainer["ffnn"]["iterations"] if spec.uses_ffnn else 0,
                 main=trainer[spec.trains]["epochs"] if spec.trains else 0,
-                pid=trainer["pid"]["epochs"] if tune_baseline else 0)
+                pid=trainer["pid"]["epochs"] if tune_baseline else 0,
+                fgs_pid=trainer["pid"]["epochs"] if tune_fgs else 0)
     steps = round(task["horizon"] / exp.control_dt) + 1  # control instants per stage-2 rollout
     rollout = rollout_options(exp, worth_compiling(trainer["compile"], exp.device, steps * max(plan.main, plan.pid)))
     scenario = build_scenario(config["scenario"])
@@ -96,9 +99,16 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
                                                        epochs_before=plan.main):
                 return float("nan")
 
+            # -- the fuzzy gain-scheduled PID baseline (Zhao et al. 1993), the same optimizer, loss and budget
+            fgs_pid, _ = exp.build_controller("fgs_pid", config["baselines"]["fgs_pid"])
+            if tune_fgs and not train_closed_loop(exp, run, writer, progress, "fgs_pid", "fgs_pid", fgs_pid, fgs_pid,
+                                                  trainer["pid"], plan, val_ref, rollout, seed_offset=70_000,
+                                                  epochs_before=plan.main + plan.pid):
+                return float("nan")
+
             # -- evaluation on the default scenario (the evaluator's code path)
             controllers = compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn,
-                                               pid if tune_baseline else main)
+                                               pid if tune_baseline else main, fgs_pid if tune_fgs else main)
             eval_scenario = dataclasses.replace(scenario, horizon=trainer["eval_horizon"])
             result = evaluate_scenario(eval_scenario, exp.plant, controllers, dt=trainer["eval_dt"],
                                        control_dt=exp.control_dt,

@@ -6,7 +6,8 @@ defaults:
   - task: default
   - trainer: default
   - scenario: case1_sine
-  - controller@baselines.pid: pid      # the PID baseline (tuned), CTC and MRGS for the comparison
+  - controller@baselines.pid: pid      # the PID baseline (tuned), the fuzzy gain-scheduled PID (tuned), CTC, MRGS
+  - controller@baselines.fgs_pid: fgs_pid
   - controller@baselines.ctc: ctc
   - controller@baselines.mrgs: mrgs
   - _self_

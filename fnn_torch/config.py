@@ -9,6 +9,7 @@ setup both entry scripts share. Every error is a one-line :class:`ConfigError` n
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,7 @@ from .friction import FRICTION_MODELS
 from .integrators import INTEGRATORS
 from .plant import Plant, PlantRandomization, make_plant
 from .reference import REFERENCES, Reference, make_reference, time_grid
-from .registry import CONTROLLERS, CTCSection, MRGSSection, PIDSection, controller_spec
+from .registry import BASELINES, CONTROLLERS, CTCSection, FGSPIDSection, MRGSSection, PIDSection, controller_spec
 from .robot import RobotModel, load_robot
 from .rollout import COMPILE_MODES
 from .schema import (
@@ -39,11 +40,16 @@ from .schema import (
     rule,
     seed_range,
 )
+from .training import LOSSES, LR_SCHEDULES
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
            "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
+# task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
+# paper trains on the scenario's target trajectory itself, as the paper did (reported separately).
+PROTOCOLS = ("held_out", "paper")
+SELECTIONS = ("best_val", "last")  # trainer.select: the epoch kept, best on the validation set or the last one
 
 
 def robot_dir_name(name: str) -> str:
@@ -113,6 +119,7 @@ class PlantSection:
 @dataclass
 class BaselinesSection:
     pid: PIDSection
+    fgs_pid: FGSPIDSection
     ctc: CTCSection
     mrgs: MRGSSection
 
@@ -133,6 +140,8 @@ class TaskSection:
     reference: dict[str, Any] = _reference()
     randomization: RandomizationSection
     home: str = one_of(HOMES)
+    protocol: str = one_of(PROTOCOLS)
+    val_batch: int = at_least(1)
 
 
 @dataclass
@@ -172,6 +181,10 @@ class TrainerSection:
     progress: bool = boolean()
     compile: Union[bool, str] = one_of(COMPILE_MODES)
     memory_budget_gb: Optional[float] = positive(optional=True)
+    loss: str = one_of(LOSSES)
+    lr_schedule: str = one_of(LR_SCHEDULES)
+    lr_final: float = rule(lambda v: 0 < v <= 1, "a fraction in (0, 1] of the learning rate")
+    select: str = one_of(SELECTIONS)
 
 
 @dataclass
@@ -381,13 +394,13 @@ def build_experiment(config: dict) -> Experiment:
     nominal = robot.lock_joints(locked) if locked else robot
     control_dt = config["trainer"]["control_dt"] if "trainer" in config else None
     exp = Experiment(config, dtype, device, robot, locked, plant, nominal, control_dt)
-    for name in ("pid", "ctc", "mrgs"):
+    for name in BASELINES:
         _trial(f"config section baselines.{name}", lambda: exp.build_controller(name, config["baselines"][name]))
     if "task" in config:
         task = config["task"]
-        for key, horizon in (("reference", task["horizon"]), ("ffnn_reference", 1.0)):
-            ref = _trial(f"config key task.{key}", lambda: reference(task[key], horizon, control_dt, exp, batch=1,
-                                                                      home=task["home"]))
+        for key, horizon, batch in (("reference", task["horizon"], task["batch"]), ("ffnn_reference", 1.0, 1)):
+            ref = _trial(f"config key task.{key}", lambda: reference(task[key], horizon, control_dt, exp, batch=batch,
+                                                                      seed=config.get("seed"), home=task["home"]))
             try:
                 check_limits(ref, exp.nominal, f"config key task.{key} (task.home: {task['home']})")
             except ValueError as exc:
@@ -408,7 +421,7 @@ def reference(section: dict, horizon: float, dt: float, exp: Experiment, batch: 
     """A reference from a ``{kind, **params}`` section on the time grid ``0:dt:horizon``, about the ``home`` pose."""
     params = dict(section)
     kind = params.pop("kind")
-    if kind == "random_smooth" and seed is not None:
+    if seed is not None and "seed" in inspect.signature(REFERENCES[kind]).parameters:  # a random generator
         params["seed"] = seed
     t = time_grid(horizon, dt, dtype=exp.dtype, device=exp.device)
     ref = make_reference(kind, t, batch=batch, dof=exp.dof, **params)

@@ -8,7 +8,8 @@ gain and a learned residual). Without a nominal model α̂ = I.
 
 Servo mode (Fig. 2): ``u = u_FF + u_FN``, both position commands.
 
-With ``feedback=TunablePID`` instead of an FN-GS this is the FF-NN + fixed-PID ablation.
+With ``feedback=TunablePID`` instead of an FN-GS this is the FF-NN + fixed-PID ablation, with
+``feedback=NoFeedback`` the FF-NN alone.
 """
 
 from __future__ import annotations
@@ -19,7 +20,22 @@ from torch import nn
 from . import dynamics
 from .robot import RobotModel
 
-__all__ = ["FNNController"]
+__all__ = ["FNNController", "NoFeedback"]
+
+
+class NoFeedback(nn.Module):
+    """A feedback part that outputs nothing: ``FNNController(ffnn, NoFeedback(n, dt))`` is the FF-NN alone
+    (Fig. 10: the feed-forward network driving the servo open loop)."""
+
+    def __init__(self, dof: int, dt: float):
+        super().__init__()
+        self.dof, self.dt = int(dof), float(dt)
+
+    def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu"):
+        return {}
+
+    def compensate(self, state, e, ed):
+        return torch.zeros_like(e), state, {}
 
 
 class FNNController(nn.Module):

@@ -42,6 +42,8 @@ __all__ = [
     "chirp",
     "min_jerk",
     "random_smooth",
+    "scenario_mix",
+    "MIX_FAMILIES",
     "REFERENCES",
     "make_reference",
     "concat_batch",
@@ -437,6 +439,104 @@ def random_smooth(
     return Reference(t, scale * q, scale * qd, scale * qdd)
 
 
+MIX_FAMILIES = ("sine", "step", "random_smooth")
+
+
+def _uniform(gen: torch.Generator, shape, low: float, high: float) -> torch.Tensor:
+    return low + (high - low) * torch.rand(shape, generator=gen, dtype=torch.float64)
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ValueError(f"{name} must be a [low, high] pair, got {value!r}")
+    low, high = (float(x) for x in value)
+    if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
+        raise ValueError(f"{name} must be [low, high] with 0 <= low <= high < inf, got {value!r}")
+    return low, high
+
+
+def scenario_mix(
+    t: torch.Tensor,
+    batch: int = 1,
+    dof: int = 1,
+    families: Sequence[str] = MIX_FAMILIES,
+    sine_amplitude: Sequence[float] = (math.radians(1.0), math.radians(30.0)),
+    sine_frequency: Sequence[float] = (0.1, 1.0),
+    step_amplitude: Sequence[float] = (0.02, 0.5),
+    step_start: Sequence[float] = (0.05, 0.3),
+    step_smoothing: Sequence[float] = (0.05, 0.5),
+    raw_step_fraction: float = 0.5,
+    smooth_amplitude: float = 0.3,
+    smooth_bandwidth: float = 1.0,
+    n_components: int = 4,
+    seed: int = 0,
+) -> Reference:
+    """Training references drawn from the families the evaluation scenarios use (SPEC §9).
+
+    Batch element ``b`` belongs to family ``families[b % len(families)]``, so every family fills
+    an equal share of the batch. Per element and joint, independently:
+
+    * ``sine``: ``A sin(2π f t + φ)`` with A log-uniform in ``sine_amplitude`` (rad), f uniform in
+      ``sine_frequency`` (Hz), φ uniform in [0, 2π) (the scenarios: 1° at 1 rad/s, 30° at 1 Hz);
+    * ``step``: a step of size uniform in ``step_amplitude`` (rad), random sign, starting at a time
+      uniform in ``step_start`` (s); a fraction ``raw_step_fraction`` are ideal steps (q̇ = q̈ = 0,
+      as case 3), the others minimum-jerk blends of a duration uniform in ``step_smoothing`` (s);
+    * ``random_smooth``: :func:`random_smooth` with ``smooth_amplitude``, ``smooth_bandwidth`` and
+      ``n_components``.
+
+    The draws are continuous, so no drawn reference equals an evaluation reference. Reproducible from
+    ``seed`` (float64 on the CPU, then cast, as :func:`random_smooth`).
+    """
+    _check_t(t)
+    batch, dof = _check_count("batch", batch), _check_count("dof", dof)
+    families = [families] if isinstance(families, str) else list(families)
+    unknown = [f for f in families if f not in MIX_FAMILIES]
+    if not families or unknown:
+        raise ValueError(f"families must be a non-empty list of {', '.join(MIX_FAMILIES)}, got {families!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    amp, freq = _pair("sine_amplitude", sine_amplitude), _pair("sine_frequency", sine_frequency)
+    size, start, blend = (_pair(n, v) for n, v in (("step_amplitude", step_amplitude), ("step_start", step_start),
+                                                     ("step_smoothing", step_smoothing)))
+    if amp[0] <= 0 or freq[0] <= 0 or blend[0] <= 0:
+        raise ValueError("sine_amplitude, sine_frequency and step_smoothing must have low > 0, got "
+                         f"{list(amp)}, {list(freq)}, {list(blend)}")
+    if not 0 <= raw_step_fraction <= 1:
+        raise ValueError(f"raw_step_fraction must be in [0, 1], got {raw_step_fraction!r}")
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    T = t.shape[0]
+    q, qd, qdd = (torch.zeros(T, batch, dof, dtype=t.dtype, device=t.device) for _ in range(3))
+    tt = t[:, None, None].double().cpu()  # (T, 1, 1), the draws and formulas in float64 on the CPU
+    for f, family in enumerate(families):
+        idx = list(range(f, batch, len(families)))
+        if not idx:
+            continue
+        shape = (len(idx), dof)
+        if family == "sine":
+            A = torch.exp(_uniform(gen, shape, math.log(amp[0]), math.log(amp[1])))
+            w = 2 * math.pi * _uniform(gen, shape, *freq)
+            phi = _uniform(gen, shape, 0.0, 2 * math.pi)
+            arg = w * tt + phi
+            parts = (A * torch.sin(arg), A * w * torch.cos(arg), -A * w**2 * torch.sin(arg))
+        elif family == "step":
+            sign = torch.where(torch.rand(shape, generator=gen, dtype=torch.float64) < 0.5, -1.0, 1.0)
+            A = sign * _uniform(gen, shape, *size)
+            t0 = _uniform(gen, shape, *start)
+            raw = torch.rand(shape, generator=gen, dtype=torch.float64) < raw_step_fraction
+            D = _uniform(gen, shape, *blend)
+            p, dp, ddp = _quintic(((tt - t0) / D).clamp(0, 1), D)
+            ideal = (tt >= t0).to(torch.float64)
+            parts = (A * torch.where(raw, ideal, p), A * torch.where(raw, 0.0, dp), A * torch.where(raw, 0.0, ddp))
+        else:
+            sub_seed = int(torch.randint(0, 2**62, (1,), generator=gen))
+            r = random_smooth(t.double().cpu(), batch=len(idx), dof=dof, amplitude=smooth_amplitude,
+                              bandwidth=smooth_bandwidth, n_components=n_components, seed=sub_seed)
+            parts = (r.q, r.qd, r.qdd)
+        for out, part in zip((q, qd, qdd), parts):
+            out[:, idx] = part.to(dtype=t.dtype, device=t.device)
+    return Reference(t, q, qd, qdd)
+
+
 # ---------------------------------------------------------------------------------------------
 # Registry
 # ---------------------------------------------------------------------------------------------
@@ -447,6 +547,7 @@ REFERENCES = {
     "chirp": chirp,
     "min_jerk": min_jerk,
     "random_smooth": random_smooth,
+    "scenario_mix": scenario_mix,
 }
 
 

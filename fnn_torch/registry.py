@@ -22,8 +22,9 @@ from . import dynamics
 from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID
 from .ffnn import FFNN, FFNN_ACTIVATIONS
 from .fuzzy import FNGS, MEMBERSHIP_FUNCTIONS
+from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
 from .plant import Plant
-from .proposed import FNNController
+from .proposed import FNNController, NoFeedback
 from .robot import RobotModel
 from .schema import ConfigError, at_least, boolean, non_negative, one_of, positive, rule
 from .training import FFNN_TARGETS
@@ -106,6 +107,36 @@ class FFNNPIDSection:
 
 
 @dataclass
+class FGSGains:  # Zhao et al. 1993: K_p in [kp_min, kp_max], K_d in [kd_min, kd_max]
+    kp_min: float = non_negative()
+    kp_max: float = non_negative()
+    kd_min: float = positive()
+    kd_max: float = positive()
+
+
+@dataclass
+class FGSGainsByMode:
+    servo: FGSGains
+    torque: FGSGains
+
+
+@dataclass
+class FGSPIDSection:
+    name: str
+    gains: FGSGainsByMode
+    error_scale: float = positive()
+    rate_scale: float = positive()
+    defuzzification: str = one_of(DEFUZZIFICATIONS)
+    integral_limit: float = positive()
+
+
+@dataclass
+class FFNNOnlySection:
+    name: str
+    ffnn: FFNNSection
+
+
+@dataclass
 class CTCSection:
     name: str
     kp: float = non_negative()
@@ -166,6 +197,19 @@ def _pid(section, nominal, plant, control_dt, ffnn):
     return pid, pid
 
 
+def _fgs_pid(section, nominal, plant, control_dt, ffnn):
+    for mode, g in section["gains"].items():
+        if g["kp_max"] < g["kp_min"] or g["kd_max"] < g["kd_min"]:
+            raise ConfigError(f"config section {section['name']}.gains.{mode}: kp_max must be >= kp_min and kd_max "
+                              f">= kd_min, got {g}")
+    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt)
+    return ctrl, ctrl
+
+
+def _ffnn_only(section, nominal, plant, control_dt, ffnn):
+    return FNNController(ffnn, NoFeedback(nominal.dof, control_dt), mode=plant.mode), None
+
+
 def _through_servo(ctrl, nominal: RobotModel, plant: Plant):
     """A torque law on a servo plant: through the nominal servo inverse."""
     return TorqueToServo(ctrl, plant.servo, nominal.actuators.motor_constant) if plant.mode == "servo" else ctrl
@@ -205,10 +249,13 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ffnn_pid": ControllerSpec(FFNNPIDSection, _ffnn_pid, uses_ffnn=True, trains="pid", checkpoint="ffnn_pid",
                                kind="pid"),
     "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid"),
+    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid"),
+    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True),
     "ctc": ControllerSpec(CTCSection, _ctc),
     "mrgs": ControllerSpec(MRGSSection, _mrgs),
 }
-BASELINES = ("pid", "ctc", "mrgs")  # config keys baselines.<name>: the comparison every run reports
+BASELINES = ("pid", "fgs_pid", "ctc", "mrgs")  # config keys baselines.<name>: the comparison every run reports
+TUNED_BASELINES = ("pid", "fgs_pid")  # tuned in train.py with the optimizer, loss and budget of the FN-GS (trainer.pid)
 
 
 def controller_spec(name: str) -> ControllerSpec:
@@ -218,21 +265,24 @@ def controller_spec(name: str) -> ControllerSpec:
 
 
 def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, control_dt: float, main: nn.Module | None,
-                         ffnn: FFNN | None, pid: TunablePID | None) -> dict:
-    """Every controller of a comparison table: the main one, the tuned PID, CTC, MRGS and FF-NN + PID.
+                         ffnn: FFNN | None, pid: TunablePID | None, fgs_pid: FuzzyGainPID | None = None) -> dict:
+    """Every controller of a comparison table: the main one, the tuned PID and fuzzy gain-scheduled PID, CTC,
+    MRGS, FF-NN + PID and the FF-NN alone.
 
-    ``main`` is the run's controller (None when its checkpoint is absent), ``pid`` the tuned PID
-    baseline (None if not trained). Shared by the end-of-training table and ``evaluate.py``.
+    ``main`` is the run's controller (None when its checkpoint is absent), ``pid`` and ``fgs_pid`` the tuned
+    baselines (None if not trained). Shared by the end-of-training table and ``evaluate.py``.
     """
     name = config["controller"]["name"]
     out = {} if main is None else {name: main}
-    if pid is not None:
-        out.setdefault("pid", pid)
+    for baseline, tuned in (("pid", pid), ("fgs_pid", fgs_pid)):
+        if tuned is not None:
+            out.setdefault(baseline, tuned)
     for baseline in ("ctc", "mrgs"):
         if baseline not in out:
             out[baseline] = CONTROLLERS[baseline].build(config["baselines"][baseline], nominal, plant, control_dt,
                                                         None)[0]
     if ffnn is not None and pid is not None and "ffnn_pid" not in out:  # the ablation: FF-NN + the tuned PID
         out["ffnn_pid"] = _proposed(ffnn, pid_feedback(pid), nominal, plant, decoupling=False)
+    if ffnn is not None and "ffnn" not in out:  # the FF-NN alone (Fig. 10)
+        out["ffnn"] = _ffnn_only(None, nominal, plant, control_dt, ffnn)[0]
     return out
-

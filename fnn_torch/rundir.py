@@ -25,7 +25,7 @@ from .serialization import controller_to_dict
 
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty"]
 
-STAGES = ("ffnn", "main", "pid", "eval", "done")  # a run's stages in order; last.pt says which one it is in
+STAGES = ("ffnn", "main", "pid", "fgs_pid", "eval", "done")  # a run's stages in order; last.pt says which one it is in
 OUTPUTS = ("checkpoints", "tb", "eval.md", ".hydra")  # what a run writes (what overwrite=true removes)
 
 

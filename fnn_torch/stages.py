@@ -8,13 +8,16 @@ iterations, then the main controller's epochs, then the PID baseline's.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 from tqdm import tqdm
 
 from . import figures
-from .config import Experiment, build_randomization, reference
+from .config import Experiment, build_randomization, build_scenario, reference
+from .evaluation import scenario_reference
+from .fuzzy import FNGS
 from .plant import randomize_plant
 from .registry import build_ffnn
 from .rollout import simulate
@@ -27,15 +30,22 @@ __all__ = ["Plan", "finished", "train_ffnn", "train_closed_loop", "hparams"]
 
 @dataclass(frozen=True)
 class Plan:
-    """Steps per stage (stage-1 iterations, epochs of the main controller and of the PID baseline)."""
+    """Steps per stage (stage-1 iterations, epochs of the main controller and of the tuned baselines)."""
 
     ffnn: int
     main: int
     pid: int
+    fgs_pid: int = 0
 
     def first_step(self, stage: str) -> int:
         """Where ``stage`` starts on TensorBoard's x-axis."""
-        return {"ffnn": 0, "main": self.ffnn, "pid": self.ffnn + self.main}.get(stage, self.ffnn + self.main + self.pid)
+        order = (("ffnn", self.ffnn), ("main", self.main), ("pid", self.pid), ("fgs_pid", self.fgs_pid))
+        step = 0
+        for name, steps in order:
+            if name == stage:
+                return step
+            step += steps
+        return step
 
 
 def finished(progress: dict, stage: str) -> bool:
@@ -47,7 +57,7 @@ def _resume_state(progress: dict, stage: str) -> dict | None:
     return progress if progress["stage"] == stage and progress.get("epoch", 0) > 0 else None
 
 
-def _save_progress(run: RunDir, writer, stage: str, done: int, module=None, optimizer=None) -> None:
+def _save_progress(run: RunDir, writer, stage: str, done: int, module=None, optimizer=None, best=None) -> None:
     """``last.pt`` at ``done`` steps into ``stage`` (weights, optimizer and RNG when mid-stage).
 
     TensorBoard is flushed first, so a kill after this point loses no event before it (those after
@@ -58,6 +68,8 @@ def _save_progress(run: RunDir, writer, stage: str, done: int, module=None, opti
     if module is not None:
         state.update(module={k: v.detach().clone() for k, v in module.state_dict().items()},
                      optimizer=optimizer.state_dict(), rng=torch.get_rng_state())
+        if best is not None:
+            state["best"] = best
     run.save_progress(state)
 
 
@@ -119,20 +131,24 @@ def rollout_options(exp: Experiment, compile_mode) -> dict:
             "memory_budget": None if budget is None else budget * 2**30, "compile": compile_mode}
 
 
-def train_closed_loop(exp: Experiment, run: RunDir, writer, progress: dict, stage: str, name: str, controller,
-                      trainable, fit: dict, plan: Plan, val_ref, rollout: dict, seed_offset: int,
-                      epochs_before: int = 0) -> bool:
-    """Stage 2 (eq. 28): ``fit["epochs"]`` epochs of BPTT of ``trainable`` inside ``controller``.
+VALIDATION_SEED = 90_000  # held-out set: seed·100003 + 90000, never a training epoch's seed (those are < 90000 apart)
 
-    ``name`` is the checkpoint and TensorBoard namespace (fngs, ffnn_pid or pid). Returns False when
-    ``trainer.stop_after`` stopped the run (a testing aid: as if killed after a checkpoint).
+
+def _training_set(exp: Experiment, seed_offset: int):
+    """(plant_for_epoch, reference_for_epoch) of stage 2 under ``task.protocol``.
+
+    held_out: every epoch draws ``task.batch`` references of the scenario families and as many randomized
+    plants from its own seed; paper: the scenario's target trajectory on the true plant (with the scenario's
+    payload) every epoch, as the paper trained (N = 50).
     """
-    if finished(progress, stage):
-        saved = run.load_module(name, kind_of(trainable), exp.dof)
-        trainable.load_state_dict(saved.state_dict())
-        return True
-    config, t = exp.config, exp.config["trainer"]
-    task, seed = config["task"], config["seed"]
+    config, task, seed = exp.config, exp.config["task"], exp.config["seed"]
+    if task["protocol"] == "paper":
+        scenario = build_scenario(config["scenario"])
+        plant = exp.plant
+        if scenario.payload:
+            plant = dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
+        target = scenario_reference(scenario, exp.dof, exp.control_dt, exp.dtype, exp.device, robot=exp.nominal)
+        return (lambda epoch: plant), (lambda epoch: target)
     randomization = build_randomization(task["randomization"])
 
     def plant_for_epoch(epoch):
@@ -143,57 +159,121 @@ def train_closed_loop(exp: Experiment, run: RunDir, writer, progress: dict, stag
         return reference(task["reference"], task["horizon"], exp.control_dt, exp, task["batch"],
                          seed=seed * 100_003 + seed_offset + epoch, home=task["home"])
 
+    return plant_for_epoch, reference_for_epoch
+
+
+def validation_set(exp: Experiment):
+    """The held-out set that picks the best epoch: ``task.val_batch`` references of the training families and
+    randomized plants from :data:`VALIDATION_SEED` (the same for the main controller and the baselines), never
+    an evaluation reference. None under the paper protocol (its target is the evaluation reference)."""
+    task, seed = exp.config["task"], exp.config["seed"]
+    if task["protocol"] == "paper":
+        return None
+    val_seed = seed * 100_003 + VALIDATION_SEED
+    plant = randomize_plant(exp.plant, task["val_batch"], seed=val_seed,
+                            randomization=build_randomization(task["randomization"]))
+    ref = reference(task["reference"], task["horizon"], exp.control_dt, exp, task["val_batch"], seed=val_seed,
+                    home=task["home"])
+    return plant, ref
+
+
+def train_closed_loop(exp: Experiment, run: RunDir, writer, progress: dict, stage: str, name: str, controller,
+                      trainable, fit: dict, plan: Plan, val_ref, rollout: dict, seed_offset: int,
+                      epochs_before: int = 0) -> bool:
+    """Stage 2 (eq. 28): ``fit["epochs"]`` epochs of BPTT of ``trainable`` inside ``controller``.
+
+    ``name`` is the checkpoint and TensorBoard namespace (fngs, ffnn_pid or pid). Every ``val_every``
+    epochs (and after the last) the held-out validation loss is measured; with ``trainer.select:
+    best_val`` the checkpoint keeps the best epoch's weights (the paper protocol keeps the last).
+    ``val_ref`` is the scenario reference whose curves are logged for watching (``scenario/*``), never
+    for selection. Returns False when ``trainer.stop_after`` stopped the run (a testing aid: as if
+    killed after a checkpoint).
+    """
+    if finished(progress, stage):
+        saved = run.load_module(name, kind_of(trainable), exp.dof)
+        trainable.load_state_dict(saved.state_dict())
+        return True
+    t = exp.config["trainer"]
+    plant_for_epoch, reference_for_epoch = _training_set(exp, seed_offset)
+    validation = validation_set(exp)
+    select_best = validation is not None and t["select"] == "best_val"
+    epochs = fit["epochs"]
     trainer = ClosedLoopTrainer(controller, list(trainable.parameters()), plant_for_epoch, reference_for_epoch,
                                 lr=fit["lr"], clip=t["clip"], effort_weight=t["effort_weight"], rollout=rollout,
-                                stage=f"stage 2 {name}" if stage == "main" else "PID baseline")
-    start, epochs = 0, fit["epochs"]
+                                stage=f"stage 2 {name}" if stage == "main" else f"{name} baseline", loss=t["loss"],
+                                lr_schedule=t["lr_schedule"], epochs=epochs, lr_final=t["lr_final"])
+    start, best = 0, None
     resumed = _resume_state(progress, stage)
-    if resumed:  # weights, optimizer and RNG as they were
+    if resumed:  # weights, optimizer, RNG and the best epoch so far as they were
         trainable.load_state_dict(resumed["module"])
         trainer.optimizer.load_state_dict(resumed["optimizer"])
         torch.set_rng_state(resumed["rng"])
-        start = resumed["epoch"]
-    desc = f"stage 2 {name}" if stage == "main" else "PID baseline"
+        start, best = resumed["epoch"], resumed.get("best")
+    desc = f"stage 2 {name}" if stage == "main" else f"{name} baseline"
+    stats = {}
     for epoch in tqdm(range(start, epochs), desc=desc, disable=not t["progress"]):
+        if validation is not None and epoch % t["val_every"] == 0:  # the weights before this epoch's step
+            best = _validate(trainer, validation, name, writer, plan.first_step(stage) + epoch, epoch, trainable, best)
         stats = trainer.epoch(epoch)
         step, last = plan.first_step(stage) + epoch, epoch == epochs - 1
-        writer.add_scalar(f"{name}/loss", stats["loss"], step)
-        writer.add_scalar(f"{name}/grad_norm", stats["grad_norm"], step)
+        for key in ("loss", "grad_norm", "lr"):
+            writer.add_scalar(f"{name}/{key}", stats[key], step)
         if epoch % t["val_every"] == 0 or last:
-            log_validation(name, controller, exp.plant, val_ref, rollout, writer, step, trainable,
-                           figures_now=epoch % t["figures_every"] == 0 or last)
+            log_scenario(name, controller, exp.plant, val_ref, rollout, writer, step, trainable,
+                         figures_now=epoch % t["figures_every"] == 0 or last)
         if epoch % t["histograms_every"] == 0 or last:
             for pname, p in trainable.named_parameters():
                 writer.add_histogram(f"{name}/{pname}", p.detach(), step)
-        if hasattr(trainable, "memberships"):  # an FN-GS
+        if isinstance(trainable, FNGS):  # an FN-GS
             log_memberships(trainable, writer, step)
         done = epoch + 1
         if done % t["save_every"] == 0 and not last:
             run.save_module(name, trainable, {"stage": stage, "epoch": done}, {"loss": stats["loss"]})
-            _save_progress(run, writer, stage, done, trainable, trainer.optimizer)
+            _save_progress(run, writer, stage, done, trainable, trainer.optimizer, best)
         if t["stop_after"] is not None and epochs_before + done >= t["stop_after"] and not last:
             print(f"stopping after {t['stop_after']} closed-loop epochs (trainer.stop_after)")
             return False
-    metrics = {"loss": stats["loss"]} if epochs > start else {}
+    if validation is not None and epochs > start:  # the weights after the last step
+        best = _validate(trainer, validation, name, writer, plan.first_step(stage) + epochs, epochs, trainable, best)
+    metrics = {"loss": stats["loss"]} if stats else {}
+    if best is not None:
+        metrics.update(val_loss=best["loss"], best_epoch=best["epoch"])
+        if select_best:
+            trainable.load_state_dict(best["module"])
+            print(f"{desc}: kept epoch {best['epoch']} of {epochs} (validation loss {best['loss']:.4g})")
     run.save_module(name, trainable, {"stage": stage, "epoch": epochs}, metrics)
     _save_progress(run, writer, STAGES[STAGES.index(stage) + 1], 0)
     return True
 
 
+def _validate(trainer, validation, name, writer, step, epoch, trainable, best):
+    """Log the held-out loss of the current weights (``epoch`` steps done); the best so far, updated."""
+    plant, ref = validation
+    stats = trainer.validation_loss(plant, ref)
+    loss = stats["loss"]
+    for key, value in stats.items():
+        writer.add_scalar(f"val/{name}_{key}", value, step)
+    if best is None or loss < best["loss"]:
+        weights = {k: v.detach().clone() for k, v in trainable.state_dict().items()}
+        return {"loss": loss, "epoch": epoch, "module": weights}
+    return best
+
+
 # -- logging ----------------------------------------------------------------------------------------
-def log_validation(tag, controller, plant, val_ref, rollout, writer, step, trainable, figures_now):
+def log_scenario(tag, controller, plant, val_ref, rollout, writer, step, trainable, figures_now):
+    """The scenario reference's per-joint RMSE and mean gains (``scenario/*``, ``gains/*``), figures: for watching."""
     with torch.no_grad():
         traj = simulate(plant, controller, val_ref, dt=rollout["dt"], control_dt=rollout["control_dt"],
                         integrator=rollout["integrator"])
     for j, v in enumerate(traj.error.pow(2).mean((0, 1)).sqrt().tolist()):
-        writer.add_scalar(f"val/{tag}_rmse_j{j}", v, step)
+        writer.add_scalar(f"scenario/{tag}_rmse_j{j}", v, step)
     for key in ("Kp", "Ki", "Kv", "Kd"):
         if key in traj.info:
             for j, v in enumerate(traj.info[key].mean((0, 1)).tolist()):
                 writer.add_scalar(f"gains/{tag}_{key}_j{j}", v, step)
     if figures_now:
         writer.add_figure(f"{tag}/trajectory", figures.plot_trajectory(traj), step)
-        if hasattr(trainable, "memberships"):
+        if isinstance(trainable, FNGS):
             writer.add_figure("fngs/membership_functions", figures.plot_membership_functions(trainable, 0), step)
             writer.add_figure("fngs/control_surface", figures.plot_control_surface(trainable, 0), step)
 

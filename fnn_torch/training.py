@@ -30,7 +30,7 @@ from .reference import Reference
 from .rollout import SimulationError, Trajectory, simulate
 
 __all__ = ["ffnn_targets", "fit_ffnn", "closed_loop_loss", "ClosedLoopTrainer", "FFNN_TARGETS", "TrainingDiverged",
-           "PARAMETER_LIMIT"]
+           "PARAMETER_LIMIT", "LOSSES", "LR_SCHEDULES", "reference_size", "learning_rate"]
 
 FFNN_TARGETS = ("full", "eq6")
 # |weight| beyond which an optimizer step has blown up: w² (a gain or a width) overflows float32 at 1.8e19, and
@@ -125,13 +125,44 @@ def fit_ffnn(ffnn, inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], targ
     return losses
 
 
-def closed_loop_loss(traj: Trajectory, effort_weight: float = 0.0) -> torch.Tensor:
-    """Eq. 28, ``E_p = ½ e_p²`` averaged over time, batch and joints, plus ``effort_weight · mean u_fb²``."""
-    loss = 0.5 * traj.error.pow(2).mean()
+LOSSES = ("absolute", "relative")
+LR_SCHEDULES = ("constant", "cosine")
+RELATIVE_FLOOR = 1e-3  # rad: the smallest reference size a relative error is taken against
+
+
+def reference_size(q_ref: torch.Tensor) -> torch.Tensor:
+    """(B, n) half the range of each reference (T, B, n), at least :data:`RELATIVE_FLOOR`: a sine's amplitude,
+    half a step's size."""
+    return ((q_ref.amax(0) - q_ref.amin(0)) / 2).clamp_min(RELATIVE_FLOOR)
+
+
+def closed_loop_loss(traj: Trajectory, effort_weight: float = 0.0, loss: str = "absolute") -> torch.Tensor:
+    """Eq. 28, ``E_p = ½ e_p²`` averaged over time, batch and joints, plus ``effort_weight · mean u_fb²``.
+
+    ``loss="relative"`` divides each reference's error by its own size (:func:`reference_size`), so a 1°
+    sine weighs as much as a 0.5 rad step in a batch of mixed references (SPEC §9: a plain mean of e²
+    is dominated by the largest ones).
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss is {loss!r}; choose one of {', '.join(LOSSES)}")
+    error = traj.error
+    if loss == "relative":
+        error = error / reference_size(traj.q_ref.detach())
+    loss = 0.5 * error.pow(2).mean()
     if effort_weight > 0:
         u = traj.info.get("u_fb", traj.u)
         loss = loss + effort_weight * u.pow(2).mean()
     return loss
+
+
+def learning_rate(lr: float, epoch: int, epochs: int, schedule: str = "constant", final: float = 1.0) -> float:
+    """The learning rate of ``epoch`` (0-based) of ``epochs``: constant, or a cosine from ``lr`` down to ``final · lr``
+    at the last epoch. A pure function of the epoch, so a resumed run continues the same schedule."""
+    if schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule is {schedule!r}; choose one of {', '.join(LR_SCHEDULES)}")
+    if schedule == "constant" or epochs <= 1:
+        return lr
+    return lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(epoch, epochs - 1) / (epochs - 1))))
 
 
 @dataclass
@@ -155,24 +186,33 @@ class ClosedLoopTrainer:
     effort_weight: float = 0.0
     rollout: dict | None = None
     stage: str = "closed-loop"
+    loss: str = "absolute"  # or "relative" (closed_loop_loss)
+    lr_schedule: str = "constant"  # or "cosine" over ``epochs`` down to ``lr_final · lr``
+    epochs: int = 1
+    lr_final: float = 1.0
 
     def __post_init__(self):
         if not self.parameters:
             raise ValueError(f"{self.stage}: no parameters to train")
         _check_lr(self.lr, self.stage)
+        learning_rate(self.lr, 0, self.epochs, self.lr_schedule, self.lr_final)  # a bad schedule fails here
+        if self.loss not in LOSSES:
+            raise ValueError(f"{self.stage}: loss is {self.loss!r}; choose one of {', '.join(LOSSES)}")
         self.optimizer = torch.optim.Adam(self.parameters, lr=self.lr)
         self._names = _names(self.controller, self.parameters)
 
     def epoch(self, epoch: int) -> dict[str, float]:
         plant = self.plant_for_epoch(epoch)
         ref = self.reference_for_epoch(epoch)
-        lr = float(self.optimizer.param_groups[0]["lr"])
+        lr = learning_rate(self.lr, epoch, self.epochs, self.lr_schedule, self.lr_final)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         try:
             traj = simulate(plant, self.controller, ref, seed=epoch, **(self.rollout or {}))
         except SimulationError as exc:
             raise TrainingDiverged(f"{self.stage} training diverged at epoch {epoch} (lr = {lr:g}): the rollout "
                                    f"blew up: {exc}; lower the learning rate or the initial gains") from exc
-        loss = closed_loop_loss(traj, self.effort_weight)
+        loss = closed_loop_loss(traj, self.effort_weight, self.loss)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.parameters if p.grad is not None]
@@ -190,5 +230,18 @@ class ClosedLoopTrainer:
             raise TrainingDiverged(f"{self.stage} training diverged at epoch {epoch}: after the optimizer step "
                                    f"{blown} (lr = {lr:g}); lower the learning rate")
         rmse = traj.error.detach().pow(2).mean((0, 1)).sqrt()
-        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
+        return {"loss": float(loss.detach()), "grad_norm": float(grad_norm), "lr": lr,
                 **{f"rmse_j{j}": float(v) for j, v in enumerate(rmse)}}
+
+    def validation_loss(self, plant: Plant, reference: Reference) -> dict[str, float]:
+        """The training loss (and per-joint RMSE) on a held-out set, no gradient: what picks the best epoch."""
+        options = {k: v for k, v in (self.rollout or {}).items() if k not in ("truncate_every", "checkpoint_every",
+                                                                                  "memory_budget")}
+        with torch.no_grad():
+            try:
+                traj = simulate(plant, self.controller, reference, **options)
+            except SimulationError:  # weights that diverge on the held-out set are never the best
+                return {"loss": math.inf}
+        rmse = traj.error.pow(2).mean((0, 1)).sqrt().tolist()
+        return {"loss": float(closed_loop_loss(traj, self.effort_weight, self.loss)),
+                **{f"rmse_j{j}": v for j, v in enumerate(rmse)}}

@@ -65,7 +65,7 @@ CONFIG_CASES = [
     (["task.randomization.friction_scale=[-1.0,1.0]"], "task.randomization.friction_scale"),
     (["task.randomization.inertia_scale=[1.0]"], "task.randomization.inertia_scale"),
     (["task.reference.kind=zigzag"], "task.reference"),
-    (["task.reference.bandwidth=-1.0"], "task.reference"),
+    (["task.reference.sine_frequency=[-1.0,1.0]"], "task.reference"),
     (["controller.fngs.width=0"], "controller.fngs.width"),
     (["controller.fngs.error_scale=-0.1"], "controller.fngs.error_scale"),
     (["controller.fngs.centers=[1.0,0.0,-1.0]"], "controller.fngs.centers"),
@@ -97,7 +97,7 @@ CONFIG_CASES = [
      "scenario experiment_sine is defined for robot ['puma560', 'one_link'], not 'two_link'"),
     (["task.home=middle"], "task.home is 'middle'; allowed: one of zero, mid_range"),
     (["robot=puma560", "scenario=arm_sine", "~task.reference", "+task.reference={kind:sine,amplitude:2.0,omega:1.0}"],
-     "task.reference (task.home: zero): the reference of joint joint3 reaches 0.9589 rad, beyond its upper limit"),
+     "task.reference (task.home: zero): the reference of joint joint3 reaches 2 rad, beyond its upper limit"),
 ]
 if not __import__("torch").cuda.is_available():
     CONFIG_CASES.append((["device=cuda"], "device is 'cuda', but CUDA is not available here"))

@@ -32,6 +32,7 @@ from fnn_torch.controllers import Controller, TunablePID
 from fnn_torch.evaluation import Scenario, evaluate_scenario, finished_controllers, format_table, robustness_grid
 from fnn_torch.ffnn import FFNN
 from fnn_torch.fuzzy import FNGS
+from fnn_torch.fuzzy_pid import FuzzyGainPID
 from fnn_torch.reference import sine, time_grid
 from fnn_torch.rollout import SimulationError, simulate
 from fnn_torch.serialization import CONTROLLER_KINDS, MODEL_ARGS, controller_from_dict, controller_to_dict
@@ -58,7 +59,7 @@ def fingerprint(two_link):
 
 def _module(kind: str):
     return {"ffnn": lambda: FFNN(2, hidden=3, seed=0), "fngs": lambda: FNGS(2),
-            "pid": lambda: TunablePID([4.0, 9.0], 1.0, 0.5)}[kind]()
+            "pid": lambda: TunablePID([4.0, 9.0], 1.0, 0.5), "fgs_pid": lambda: FuzzyGainPID(dof=2)}[kind]()
 
 
 def _write(path: Path, kind: str, fingerprint: dict, edit=None) -> Path:

@@ -19,6 +19,7 @@ from fnn_torch.reference import (
     min_jerk,
     multisine,
     random_smooth,
+    scenario_mix,
     sine,
     step,
     time_grid,
@@ -111,6 +112,8 @@ DEFAULT_CASES = {
     "chirp": dict(amplitude=0.2, omega0=(0.5, 1.0), omega1=(10.0, 3.0)),
     "min_jerk": dict(start=(0.0, 0.3), goal=(0.5, -0.7), t0=(0.5, 1.0), duration=(1.0, 0.3)),
     "random_smooth": dict(amplitude=(0.5, 0.1), bandwidth=(1.0, 3.0), seed=3),
+    # the smooth families (the ideal steps have no derivative, the blends' ends fall between samples)
+    "scenario_mix": dict(families=["sine", "random_smooth"], seed=3),
 }
 
 
@@ -367,7 +370,7 @@ def test_make_reference_calls_the_generator():
     t = time_grid(1.0, 0.01)
     a, b = make_reference("chirp", t, batch=2, dof=2, omega1=4.0), chirp(t, 2, 2, omega1=4.0)
     assert torch.equal(a.q, b.q) and torch.equal(a.qdd, b.qdd)
-    assert set(REFERENCES) == {"sine", "step", "multisine", "chirp", "min_jerk", "random_smooth"}
+    assert set(REFERENCES) == {"sine", "step", "multisine", "chirp", "min_jerk", "random_smooth", "scenario_mix"}
 
 
 def test_concat_batch():
@@ -432,7 +435,8 @@ BAD = [
     (lambda: time_grid(1.0, 0.1, dtype=torch.int64), r"dtype must be a floating-point torch.dtype, got torch.int64"),
     (
         lambda: make_reference("squre", _t),
-        r'^unknown reference "squre"; choose one of sine, step, multisine, chirp, min_jerk, random_smooth$',
+        r'^unknown reference "squre"; choose one of sine, step, multisine, chirp, min_jerk, random_smooth, '
+        r'scenario_mix$',
     ),
     (
         lambda: make_reference("sine", _t, amplitud=1.0),
@@ -480,3 +484,83 @@ BAD = [
 def test_bad_inputs_raise_value_error(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+# ---------------------------------------------------------------------------------------------
+# scenario_mix: the training references of the scenario families
+# ---------------------------------------------------------------------------------------------
+MIX = dict(families=["sine", "step"], sine_amplitude=(math.radians(1.0), math.radians(30.0)), sine_frequency=(0.1, 1.0),
+           step_amplitude=(0.02, 0.5), step_start=(0.05, 0.3), step_smoothing=(0.2, 0.6))
+
+
+def _sine_parameters(r: Reference, k: int = 7):
+    """(A, ω) of pure sines from one sample: ω² = −q̈/q, A² = q² + (q̇/ω)²."""
+    q, qd, qdd = r.q[k], r.qd[k], r.qdd[k]
+    w = (-qdd / q).sqrt()
+    return (q**2 + (qd / w) ** 2).sqrt(), w
+
+
+def test_mix_families_fill_the_batch_in_turn_and_stay_in_their_ranges():
+    t = time_grid(10.0, 0.01)
+    r = scenario_mix(t, batch=600, dof=2, seed=11, **MIX)
+    sines, steps = slice(0, None, 2), slice(1, None, 2)
+    A, w = _sine_parameters(Reference(t, r.q[:, sines], r.qd[:, sines], r.qdd[:, sines]))
+    phi = torch.atan2(r.q[7, sines] * w, r.qd[7, sines]) - w * t[7]
+    assert torch.allclose(r.q[:, sines], A * torch.sin(w * t[:, None, None] + phi), atol=1e-9)  # pure sines
+    lo, hi = MIX["sine_amplitude"]
+    assert float(A.min()) >= lo * (1 - 1e-9) and float(A.max()) <= hi * (1 + 1e-9)
+    f = w / (2 * math.pi)
+    assert float(f.min()) >= 0.1 * (1 - 1e-9) and float(f.max()) <= 1.0 * (1 + 1e-9)
+    # log-uniform amplitudes: the median is the geometric mean of the range
+    assert abs(float(A.log().median()) - 0.5 * (math.log(lo) + math.log(hi))) < 0.15
+    # steps: start from 0, end at ±[0.02, 0.5], half of them ideal (q̇ = 0 everywhere)
+    q_end = r.q[-1, steps]
+    assert float(r.q[0, steps].abs().max()) == 0.0
+    assert float(q_end.abs().min()) >= 0.02 and float(q_end.abs().max()) <= 0.5
+    assert 0.4 < float((q_end > 0).double().mean()) < 0.6
+    raw = (r.qd[:, steps] == 0).all(0)
+    assert 0.4 < float(raw.double().mean()) < 0.6
+    start = t[(r.q[:, steps] != 0).double().argmax(0)]
+    assert float(start.min()) >= 0.05 - 0.01 and float(start.max()) <= 0.3 + 0.01
+    # a blend of size A over D peaks at 1.875 |A| / D: D within the smoothing range
+    D = 1.875 * q_end.abs() / r.qd[:, steps].abs().amax(0)
+    assert float(D[~raw].min()) >= 0.2 * (1 - 1e-3) and float(D[~raw].max()) <= 0.6 * (1 + 1e-3)
+
+
+def test_mix_smoothed_steps_have_exact_derivatives():
+    params = dict(MIX, families=["step"], raw_step_fraction=0.0, seed=5)
+    assert_derivatives(lambda tt: scenario_mix(tt, batch=4, dof=2, **params), time_grid(1.0, 0.01),
+                       jerk=60 * 0.5 / 0.2**3, size=0.5)
+
+
+def test_mix_is_reproducible_seed_dependent_and_dtype_independent():
+    t = time_grid(2.0, 0.01)
+    a, b, c = (scenario_mix(t, batch=6, dof=2, seed=s) for s in (4, 4, 5))
+    assert torch.equal(a.q, b.q) and torch.equal(a.qdd, b.qdd)
+    assert not torch.allclose(a.q, c.q)
+    a32 = scenario_mix(t.float(), batch=6, dof=2, seed=4)
+    assert a32.q.dtype == torch.float32 and torch.allclose(a32.q.double(), a.q, atol=1e-6)
+
+
+def test_mix_never_draws_an_evaluation_reference():
+    """The held-out protocol: no drawn reference is case 1's, case 3's or the experiment's own."""
+    t = time_grid(3.0, 0.002)
+    drawn = scenario_mix(t, batch=400, dof=1, seed=0, **MIX)
+    evaluation = [sine(t), step(t, amplitude=0.5, start=0.1), sine(t, amplitude=0.5235988, omega=6.2831853)]
+    for ref in evaluation:
+        gap = (drawn.q - ref.q).pow(2).mean(0).sqrt()  # (B, 1)
+        assert float(gap.min()) > 1e-4
+
+
+@pytest.mark.parametrize("params, message", [
+    (dict(families=[]), "families must be a non-empty list of sine, step, random_smooth"),
+    (dict(families=["square"]), "families must be a non-empty list"),
+    (dict(sine_amplitude=(0.5, 0.1)), r"sine_amplitude must be \[low, high\] with 0 <= low <= high"),
+    (dict(step_start=(0.1,)), r"step_start must be a \[low, high\] pair"),
+    (dict(sine_frequency=(0.0, 1.0)), "must have low > 0"),
+    (dict(raw_step_fraction=1.5), r"raw_step_fraction must be in \[0, 1\], got 1.5"),
+    (dict(seed=1.5), "seed must be an integer, got 1.5"),
+])
+def test_mix_bad_parameters(params, message):
+    with pytest.raises(ValueError, match=message):
+        scenario_mix(time_grid(1.0, 0.1), batch=2, **params)

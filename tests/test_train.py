@@ -593,7 +593,7 @@ def test_ffnn_pid_main_controller_keeps_its_own_checkpoint(tmp_path):
                     run_dir=run)
     assert proc.returncode == 0, report(proc)
     ckpt = run / "checkpoints"
-    assert sorted(p.stem for p in ckpt.glob("*.pt")) == ["ffnn", "ffnn_pid", "last", "pid"]
+    assert sorted(p.stem for p in ckpt.glob("*.pt")) == ["ffnn", "ffnn_pid", "fgs_pid", "last", "pid"]
     main = load_checkpoint(ckpt / "ffnn_pid.pt", kind="pid")
     baseline = load_checkpoint(ckpt / "pid.pt", kind="pid")
     assert not torch.equal(main["state_dict"]["gain_weight"], baseline["state_dict"]["gain_weight"])

@@ -7,8 +7,5 @@ experiment_name: paper_experiment  # names the run dir
 robot:
   active: [joint1]      # drive joint 1 only
   locked_at: 0.0        # rad, the other joints' position
-task:
-  reference: {kind: random_smooth, amplitude: 0.5, bandwidth: 1.5, n_components: 4}  # rad, Hz
-  randomization: {payload: [0.0, 1.0], friction_scale: [0.5, 2.0], inertia_scale: [0.9, 1.1]}  # kg, x friction, x inertia
 controller:
   fngs: {error_scale: 0.2, rate_scale: 2.0}   # rad, rad/s: larger motions than the paper simulation

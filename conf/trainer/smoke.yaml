@@ -12,11 +12,12 @@ trainer:
   val_every: 2            # epochs between validation rollouts
   histograms_every: 2     # epochs between histograms
   figures_every: 2        # epochs between figures
-  val_horizon: 0.1        # s, validation horizon
+  val_horizon: 0.1        # s, horizon of the scenario curves
   eval_horizon: 0.2       # s, final evaluation horizon
   eval_dt: 0.002          # s
   progress: false         # tqdm progress bars
 task:
   horizon: 0.1           # s, stage 2 rollout length
   batch: 2               # references per epoch
+  val_batch: 2           # held-out validation references
   ffnn_samples: 512      # stage 1 samples

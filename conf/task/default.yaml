@@ -1,7 +1,7 @@
 # Training data: references and plant randomization.
 ffnn_samples: 8192      # stage 1 samples (r, r_dot, r_ddot) drawn from random smooth references
 ffnn_reference: {kind: random_smooth, amplitude: 0.3, bandwidth: 1.5, n_components: 6}  # rad, Hz
-horizon: 2.0            # s, stage 2 rollout length (truncated BPTT: trainer.truncate_every)
+horizon: 1.0            # s, stage 2 rollout length (truncated BPTT: trainer.truncate_every)
 batch: 24               # references (and randomized plants) per stage-2 epoch: 12 of each family
 reference:              # the scenario families, never the evaluation references (fnn_torch.reference.scenario_mix)
   kind: scenario_mix                      # reference generator (fnn_torch.reference.REFERENCES)

@@ -122,16 +122,22 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
             for name, values in done.items():
                 for j, v in enumerate(values["rmse"]):
                     writer.add_scalar(f"eval/{name}_rmse_j{j}", v, end)
-            writer.add_hparams(hparams(config), {"hparam/eval_rmse": main_rmse}, run_name="hparams")
+            held_out = run.load_metrics(spec.checkpoint).get("val_loss") if spec.checkpoint else None
+            objective = main_rmse if held_out is None else held_out  # what a sweeper minimises (see main())
+            writer.add_hparams(hparams(config), {"hparam/eval_rmse": main_rmse, "hparam/val_loss": objective},
+                               run_name="hparams")
             run.save_progress({"stage": "done", "epoch": 0})
         finally:
             writer.close()
     print(f"run dir: {run_dir}  ({time.perf_counter() - t_start:.1f} s)")
-    return main_rmse
+    return objective
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float:
+    """The objective of a sweep (Optuna minimises it): the main controller's held-out validation loss, never
+    an evaluation RMSE (no tuning on the evaluation references); under task=paper_protocol, which has no
+    held-out set, the evaluation RMSE of the scenario it trained on."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with removed_if_left_empty(run_dir):  # a refused start leaves no empty run dir behind
         config = validate(OmegaConf.to_container(cfg, resolve=True))

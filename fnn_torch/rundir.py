@@ -132,6 +132,10 @@ class RunDir:
         return save_checkpoint(self.ckpt / "last.pt", {"kind": "last", "config": self.config, "robot": self.fingerprint,
                                                        "train_state": state, "metrics": {}})
 
+    def load_metrics(self, name: str) -> dict:
+        """The ``metrics`` of checkpoint ``name`` ({} if it has none)."""
+        return load_checkpoint(self.ckpt / f"{name}.pt").get("metrics") or {}
+
     def load_module(self, name: str, kind: str, dof: int):
         return load_controller(self.ckpt / f"{name}.pt", kind=kind, robot=self.fingerprint, dof=dof)
 

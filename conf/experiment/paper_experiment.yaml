@@ -9,3 +9,9 @@ robot:
   locked_at: 0.0        # rad, the other joints' position
 controller:
   fngs: {error_scale: 0.2, rate_scale: 2.0}   # rad, rad/s: larger motions than the paper simulation
+task:
+  reference:            # the experiment's family (the general 1-30 deg, 0.1-1 Hz sines left every controller lost)
+    sine_amplitude: [0.1745329, 0.5235988]  # rad, 10 to 30 deg
+    sine_frequency: [0.5, 1.0]              # Hz
+trainer:
+  truncate_every: 100   # 0.2 s windows: 25-step ones starve the derivative gains here (no blow-up on this arm)

@@ -5,6 +5,12 @@ Results are plain data: ``{"scenario", "robot", "controllers": {name: {metric: [
 A controller whose rollout diverges (:class:`~fnn_torch.rollout.SimulationError`) does not stop
 the others: it is listed under ``result["diverged"] = {name: one-line reason}`` (a key present
 only when one diverged), its metrics are ``None`` per joint and it has no trajectory.
+
+``evaluate_scenario(..., optimal={...})`` adds the row ``"optimal"``: the best open-loop input on
+the exact plant within the actuator limits (:mod:`fnn_torch.optimal`, which says what it bounds),
+warm-started from the controller with the lowest RMSE. It is a reference, not a controller:
+:func:`finished_controllers` leaves it out, :func:`format_table` never marks it best and adds
+``rmse/opt`` columns (each row's RMSE over the optimal row's), and :func:`verdict` never names it.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ from dataclasses import dataclass, field
 import torch
 
 from . import metrics as M
+from . import optimal as O
+from .optimal import optimal_input
 from .plant import Plant, randomize_plant
 from .reference import Reference, make_reference, time_grid
 from .rollout import SimulationError, Trajectory, simulate
@@ -28,6 +36,8 @@ DEFAULT_TABLE_METRICS = ("rmse", "max_abs_error", "iae", "effort", "saturation_f
 HOMES = ("zero", "mid_range")
 SATURATED = 0.5  # a joint at its actuator limit more than this fraction of the time is "saturated"
 GRID_AXES = ("payload", "friction_scale", "inertia_scale")  # robustness grid: kg, x nominal friction, x inertia
+OPTIMAL = "optimal"  # the name of the best-achievable row (fnn_torch.optimal)
+OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "method")  # what optimal= may set
 
 
 @dataclass(frozen=True)
@@ -163,13 +173,29 @@ def _undefined(names, dof: int) -> dict[str, list[None]]:
     return {m: [None] * dof for m in names}
 
 
-def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, **rollout) -> dict:
+def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, optimal: dict | None = None,
+                      **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here).
 
     Returns ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}, "trajectories"}``
     and, when a controller's rollout diverged, ``"diverged": {name: reason}`` (see the module
     docstring); the other controllers are evaluated as usual.
+
+    ``optimal``: options of :func:`~fnn_torch.optimal.optimal_input` (any of :data:`OPTIMAL_OPTIONS`,
+    e.g. ``{"max_iterations": 200, "tolerance": 1e-4}``) to add the row ``controllers["optimal"]``
+    (same metrics; the coupling index, which would need one optimisation per joint, is None),
+    ``result["optimal"] = {"iterations", "converged", "tolerance", "method", "warm_start"}``
+    (warm_start: "flat" or the name of the controller whose input started it), its status and its
+    trajectory. None (default): no row.
     """
+    if optimal is not None:
+        if not isinstance(optimal, dict):
+            raise ValueError(f"optimal must be a dict of optimal_input options or None, got {type(optimal).__name__}")
+        unknown = sorted(set(optimal) - set(OPTIMAL_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown optimal option(s) {unknown}; allowed: {', '.join(OPTIMAL_OPTIONS)}")
+        if OPTIMAL in controllers:
+            raise ValueError(f"a controller is named {OPTIMAL!r}, the name of the optimal row; rename it")
     if scenario.payload:
         plant = dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
     r = plant.robot
@@ -197,6 +223,8 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, **rol
             continue
         result["controllers"][name] = M.summarize(values)
         trajs[name] = traj
+    if optimal is not None:
+        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout)
     if diverged:
         names = _metric_names(scenario, plant, ref)
         for name in diverged:
@@ -205,6 +233,30 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, **rol
     _add_status(result, ref)
     result["trajectories"] = trajs
     return result
+
+
+def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout) -> None:
+    """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
+    rmse = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in result["controllers"].items() if n in trajs}
+    start = min(rmse, key=rmse.get) if rmse else None
+    timing = {k: rollout[k] for k in ("dt", "integrator", "q0", "qd0", "seed") if k in rollout}
+    result["controllers"][OPTIMAL] = None
+    try:
+        found = optimal_input(plant, ref, control_dt=control_dt, warm_start=None if start is None else trajs[start].u,
+                              **timing, **options)
+    except SimulationError as exc:
+        diverged[OPTIMAL] = divergence_reason(OPTIMAL, scenario.name, exc)
+        defaults = O.optimal_input.__kwdefaults__
+        result[OPTIMAL] = {"iterations": None, "converged": False, "method": options.get("method", defaults["method"]),
+                           "tolerance": options.get("tolerance", defaults["tolerance"]), "warm_start": None}
+        return
+    values = M.summarize(trajectory_metrics(found.trajectory, plant, scenario.step))
+    if scenario.coupling and plant.dof > 1:
+        values["coupling_index"] = [None] * plant.dof
+    result["controllers"][OPTIMAL] = values
+    result[OPTIMAL] = {"iterations": found.iterations, "converged": found.converged, "tolerance": found.tolerance,
+                       "method": found.method, "warm_start": start if found.warm_start == "controller" else "flat"}
+    trajs[OPTIMAL] = found.trajectory
 
 
 def _add_status(result: dict, ref: Reference) -> None:
@@ -257,44 +309,76 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
 
 
 def finished_controllers(result: dict) -> dict[str, dict]:
-    """``result["controllers"]`` without the controllers that diverged (their metrics are None)."""
+    """``result["controllers"]`` without the controllers that diverged (their metrics are None) and
+    without the optimal row (a reference, not a controller)."""
     gone = result.get("diverged", {})
-    return {n: v for n, v in result["controllers"].items() if n not in gone}
+    return {n: v for n, v in result["controllers"].items() if n not in gone and not _is_optimal(result, n)}
+
+
+def _is_optimal(result: dict, name: str) -> bool:
+    """``name`` is the optimal row of ``result`` (a controller may be called "optimal" in a result without one)."""
+    return name == OPTIMAL and OPTIMAL in result
+
+
+def _ratio(value, reference) -> float | None:
+    """value / reference, inf for a positive value over 0, None when either is undefined."""
+    if value is None or reference is None or value != value or reference != reference:
+        return None
+    if reference == 0:
+        return 1.0 if value == 0 else math.inf
+    return value / reference
 
 
 def format_table(result: dict, metrics=DEFAULT_TABLE_METRICS) -> str:
     """A Markdown table: one row per controller, one column per metric and joint; best marked *.
 
     A controller that diverged shows "diverged" in every cell, and a line after the table gives
-    the reason; a metric that is undefined (None) or NaN shows "n/a" / "nan".
+    the reason; a metric that is undefined (None) or NaN shows "n/a" / "nan". With the optimal row,
+    one more column per joint, ``rmse/opt``: the row's RMSE over the optimal row's (1 for itself, inf
+    where the optimum is exactly 0); best is always among the controllers, never the optimal row.
     """
     ctrls = result["controllers"]
     diverged = result.get("diverged", {})
     names = list(ctrls)
     first = next(iter(ctrls.values()))
     dof = len(first["rmse"])
+    values = {n: {(m, j): (None if n in diverged else ctrls[n][m][j]) for m in metrics if m in first
+                  for j in range(dof)} for n in names}
     cols = [(m, j) for m in metrics if m in first for j in range(dof)]
+    units = {m: M.METRIC_UNITS.get(m, "") for m in metrics}
+    if OPTIMAL in result and OPTIMAL in ctrls:
+        opt = None if OPTIMAL in diverged else ctrls[OPTIMAL]["rmse"]
+        for n in names:
+            for j in range(dof):
+                own = None if n in diverged else ctrls[n]["rmse"][j]
+                values[n][("rmse/opt", j)] = 1.0 if n == OPTIMAL and own is not None else (
+                    _ratio(own, opt[j]) if opt is not None else None)
+        cols += [("rmse/opt", j) for j in range(dof)]
+        units["rmse/opt"] = "-"
     states = result.get("status")
-    header = "| controller | " + " | ".join(f"{m} j{j} [{M.METRIC_UNITS.get(m, '')}]" for m, j in cols) + " |"
+    header = "| controller | " + " | ".join(f"{m} j{j} [{units[m]}]" for m, j in cols) + " |"
     rule = "|---|" + "---:|" * len(cols)
     if states:
         header, rule = header + " status |", rule + "---|"
+    rows_ranked = [n for n in names if not _is_optimal(result, n)]  # controllers: the optimal row is never best
+    ranked = [n for n in rows_ranked if n not in diverged]
     best = {}
-    for m, j in cols:
-        finite = [v for n in names if n not in diverged and (v := ctrls[n][m][j]) is not None and v == v]
-        best[(m, j)] = min(finite) if finite else None
+    for col in cols:
+        finite = [v for n in ranked if (v := values[n][col]) is not None and v == v]
+        best[col] = min(finite) if finite else None
     rows = []
     for n in names:
         cells = []
-        for m, j in cols:
-            v = None if n in diverged else ctrls[n][m][j]
+        for col in cols:
+            v = values[n][col]
             if n in diverged:
                 cell = "diverged"
             elif v is None:
                 cell = "n/a"
             else:
                 cell = f"{v:.4g}" if v == v else "nan"
-            mark = v is not None and best[(m, j)] is not None and v == best[(m, j)] and len(names) > 1
+            mark = (n in ranked and v is not None and best[col] is not None and v == best[col]
+                    and len(rows_ranked) > 1)
             cells.append(f"**{cell}**" if mark else cell)
         rows.append(f"| {n} | " + " | ".join(cells) + " |" + (f" {states[n]} |" if states else ""))
     notes = ["", *(f"- {reason}" for reason in diverged.values())] if diverged else []
@@ -323,7 +407,8 @@ def verdict(result: dict) -> str:
     limit = (" The actuator limit decides here: every controller is at its limit most of the time."
              if len(saturated) == len(finished) else "")
     if not tracking:
-        return "Every controller lost the reference (RMSE above that of not moving): none is better here." + limit
+        return ("Every controller lost the reference (RMSE above that of not moving): none is better here." + limit
+                + _versus_optimal(result, finished))
     mean = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in tracking.items()}
     best = min(mean, key=mean.get)
     sentence = f"Lowest mean RMSE: **{best}** ({mean[best]:.3g} rad)."
@@ -333,4 +418,19 @@ def verdict(result: dict) -> str:
                      + ("better." if ratio > 1 else "worse here (the PID wins)."))
     elif "fnn" in finished and "fnn" not in tracking:
         sentence += " The proposed controller lost the reference."
-    return sentence + limit
+    return sentence + limit + _versus_optimal(result, tracking)
+
+
+def _versus_optimal(result: dict, candidates: dict) -> str:
+    """" The best controller is X× the best achievable (optimal row)." when the row exists and finished."""
+    if not (OPTIMAL in result and OPTIMAL in result["controllers"]) or OPTIMAL in result.get("diverged", {}):
+        return ""
+    mean = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in candidates.items()}
+    if not mean:
+        return ""
+    best = min(mean, key=mean.get)
+    opt = result["controllers"][OPTIMAL]["rmse"]
+    ratio = _ratio(mean[best], sum(opt) / len(opt))
+    if ratio == math.inf:
+        return f" The best controller, {best}, has a mean RMSE above 0; the optimal row tracks exactly."
+    return f" The best controller, {best}, is {ratio:.3g}× the best achievable (optimal row)."

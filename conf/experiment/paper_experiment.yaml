@@ -10,7 +10,8 @@ robot:
 controller:
   fngs: {error_scale: 0.2, rate_scale: 2.0}   # rad, rad/s: larger motions than the paper simulation
 task:
-  reference:            # the experiment's family (the general 1-30 deg, 0.1-1 Hz sines left every controller lost)
+  reference:            # the experiment's family: its scenarios are sines (with and without payload), no steps
+    families: [sine]                        # (the general sines and steps left every trained controller lost)
     sine_amplitude: [0.1745329, 0.5235988]  # rad, 10 to 30 deg
     sine_frequency: [0.5, 1.0]              # Hz
 trainer:

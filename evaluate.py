@@ -62,7 +62,8 @@ from fnn_torch.rollout import simulate
 from fnn_torch.rundir import RunDir, config_diff, removed_if_left_empty
 
 CONF = Path(__file__).resolve().parent / "conf"
-REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "effort", "saturation_fraction"),
+REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "reversal_rmse", "lag", "effort",
+                          "saturation_fraction"),
                   True: ("overshoot", "rise_time", "settling_time", "steady_state_error", "rmse")}
 CONFIDENCE = 0.95  # of the intervals over seeds
 # Training keys in which the runs of one experiment may differ: the seed, and how a run used the machine.
@@ -83,6 +84,7 @@ class Run:
     rollout: dict
     scenarios: list  # (Scenario, grid or None), those that apply to this robot
     skipped: list[str]  # why the others were skipped (scenario=all)
+    optimal: dict | None = None  # options of the optimal row (evaluation.OPTIMAL_OPTIONS), None: no row
 
 
 def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
@@ -236,13 +238,16 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict) -> Run:
             raise ConfigError(msg)
         else:
             skipped.append(msg)
-    return Run(ckpt_dir.parent, ckpt_dir, train_cfg, exp, status, controllers, rollout, scenarios, skipped)
+    return Run(ckpt_dir.parent, ckpt_dir, train_cfg, exp, status, controllers, rollout, scenarios, skipped,
+               cfg["optimal"])
 
 
-def evaluate_run(run: Run, fig_dir: Path | None = None, writer: SummaryWriter | None = None) -> list[dict]:
+def evaluate_run(run: Run, fig_dir: Path | None = None, writer: SummaryWriter | None = None,
+                 optimal_cache: dict | None = None) -> list[dict]:
     """Every scenario of ``run``: one result per scenario (evaluation.evaluate_scenario's layout).
 
-    Figures go to ``fig_dir`` and RMSE scalars and figures to ``writer``, where given.
+    Figures go to ``fig_dir`` and RMSE scalars and figures to ``writer``, where given. ``optimal_cache``
+    shares the optimal rows between the seeds of one experiment (one optimisation per scenario).
     """
     if run.status:
         print(f"note: {run.path} is {run.status}; evaluating the checkpoints it has")
@@ -251,7 +256,8 @@ def evaluate_run(run: Run, fig_dir: Path | None = None, writer: SummaryWriter | 
         if grid:
             result = robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir)
         else:
-            result = evaluate_scenario(scenario, run.exp.plant, run.controllers, **run.rollout)
+            result = evaluate_scenario(scenario, run.exp.plant, run.controllers, optimal=run.optimal,
+                                       optimal_cache=optimal_cache, **run.rollout)
             if fig_dir is not None:
                 scenario_figures(scenario, result, run.exp.plant, run.controllers, run.rollout, fig_dir, writer)
         trajectories = result.pop("trajectories", None) or {}
@@ -293,10 +299,10 @@ def write_outputs(out_dir: Path, run: Run) -> dict:
 def write_aggregate(out_dir: Path, runs: list[Run]) -> dict:
     """Statistics over the seeds of ``runs``: each run evaluated as by itself, then aggregated."""
     writer = SummaryWriter(str(out_dir / "tb"))
-    per_run = []
+    per_run, cache = [], {}  # one optimal row per scenario: it depends on the plant and reference, not the seed
     for i, run in enumerate(runs):  # figures and tb/ of the first run only
         print(f"evaluating run {i + 1}/{len(runs)} (seed {run.config['seed']}): {run.path}")
-        results = evaluate_run(run, out_dir / "figures" if i == 0 else None, writer if i == 0 else None)
+        results = evaluate_run(run, out_dir / "figures" if i == 0 else None, writer if i == 0 else None, cache)
         per_run.append({"run_dir": str(run.path), "seed": run.config["seed"], "status": run.status,
                         "scenarios": results})
     writer.close()

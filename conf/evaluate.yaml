@@ -15,6 +15,9 @@ dt: null                # s, integration step (null: the run's trainer.eval_dt)
 integrator: null        # semi_implicit, rk4 or euler (null: the run's trainer.eval_integrator)
 compile: null           # torch.compile the closed loop: true, false, auto (null: the run's trainer.compile)
 overwrite: false        # true: write into an output dir that already holds an evaluation (it is replaced)
+optimal:                # the optimal row (best open-loop input on the exact plant, fnn_torch.optimal); null: none
+  max_iterations: 30    # Gauss-Newton iterations at most
+  tolerance: 0.001      # stop when the mean relative loss improvement over 3 iterations is below this
 
 hydra:
   output_subdir: null   # evaluate.py writes .hydra/ itself, after its checks

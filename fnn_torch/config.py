@@ -261,6 +261,16 @@ def validate_scenario(section: dict, key: str = "scenario") -> dict:
     return check_section(section, ScenarioSection, key)
 
 
+def _optimal_options(v) -> bool:
+    if v is None:
+        return True
+    if not isinstance(v, dict) or set(v) - {"max_iterations", "tolerance"}:
+        return False
+    n, tol = v.get("max_iterations", 1), v.get("tolerance", 1.0)
+    return (isinstance(n, int) and not isinstance(n, bool) and n >= 1 and isinstance(tol, (int, float))
+            and not isinstance(tol, bool) and 0 < tol and math.isfinite(tol))
+
+
 EVALUATE_TOP_LEVEL = {
     "run_dir": rule(lambda v: v is None or isinstance(v, str), "a train run dir", optional=True),
     "checkpoint": rule(lambda v: v is None or isinstance(v, str), "a checkpoint file", optional=True),
@@ -271,6 +281,8 @@ EVALUATE_TOP_LEVEL = {
     "horizon": positive(optional=True), "dt": positive(optional=True),
     "integrator": one_of(INTEGRATORS, optional=True), "compile": one_of(COMPILE_MODES, optional=True),
     "overwrite": boolean(),
+    "optimal": rule(_optimal_options, "null or {max_iterations: int >= 1, tolerance: > 0} (the optimal row's options)",
+                    optional=True),
 }
 
 

@@ -134,11 +134,20 @@ def _actuator_limit(plant: Plant) -> torch.Tensor:
     return lim
 
 
+LAG_TRANSIENT = 0.2  # the first fifth of the horizon is left out of the phase lag (the start-up transient biases it)
+
+
 def trajectory_metrics(traj: Trajectory, plant: Plant, step: bool = False) -> dict[str, torch.Tensor]:
+    """Tracking and effort metrics; step metrics for a step scenario, else the error at velocity reversals
+    (:func:`fnn_torch.metrics.reversal_error`) and the phase lag after the start-up transient."""
     out = M.tracking_metrics(traj.t, traj.error)
     out.update(M.effort_metrics(traj.t, traj.u, traj.tau, _actuator_limit(plant)))
     if step:
         out.update(M.step_metrics(traj.t, traj.q, traj.q_ref))
+    elif traj.t.shape[0] >= 10:
+        out.update(M.reversal_error(traj.t, traj.error, traj.qd_ref))
+        k0 = int(LAG_TRANSIENT * traj.t.shape[0])
+        out.update(M.phase_lag(traj.t[k0:], traj.q[k0:], traj.q_ref[k0:]))
     return out
 
 
@@ -174,7 +183,7 @@ def _undefined(names, dof: int) -> dict[str, list[None]]:
 
 
 def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, optimal: dict | None = None,
-                      **rollout) -> dict:
+                      optimal_cache: dict | None = None, **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here).
 
     Returns ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}, "trajectories"}``
@@ -186,7 +195,9 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     (same metrics; the coupling index, which would need one optimisation per joint, is None),
     ``result["optimal"] = {"iterations", "converged", "tolerance", "method", "warm_start"}``
     (warm_start: "flat" or the name of the controller whose input started it), its status and its
-    trajectory. None (default): no row.
+    trajectory. None (default): no row. ``optimal_cache``: a dict shared by evaluations of the same
+    plant and scenario (the seeds of one experiment): the row is computed once per scenario name and
+    reused, since it depends on the plant and the reference only.
     """
     if optimal is not None:
         if not isinstance(optimal, dict):
@@ -224,7 +235,8 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
         result["controllers"][name] = M.summarize(values)
         trajs[name] = traj
     if optimal is not None:
-        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout)
+        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout,
+                     optimal_cache)
     if diverged:
         names = _metric_names(scenario, plant, ref)
         for name in diverged:
@@ -235,15 +247,20 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     return result
 
 
-def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout) -> None:
+def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout, cache=None) -> None:
     """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
     rmse = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in result["controllers"].items() if n in trajs}
     start = min(rmse, key=rmse.get) if rmse else None
     timing = {k: rollout[k] for k in ("dt", "integrator", "q0", "qd0", "seed") if k in rollout}
     result["controllers"][OPTIMAL] = None
     try:
-        found = optimal_input(plant, ref, control_dt=control_dt, warm_start=None if start is None else trajs[start].u,
-                              **timing, **options)
+        if cache is not None and scenario.name in cache:
+            found, start = cache[scenario.name]
+        else:
+            found = optimal_input(plant, ref, control_dt=control_dt,
+                                  warm_start=None if start is None else trajs[start].u, **timing, **options)
+            if cache is not None:
+                cache[scenario.name] = (found, start)
     except SimulationError as exc:
         diverged[OPTIMAL] = divergence_reason(OPTIMAL, scenario.name, exc)
         defaults = O.optimal_input.__kwdefaults__

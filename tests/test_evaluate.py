@@ -34,7 +34,7 @@ from fnn_torch import load_robot
 from fnn_torch.checkpoint import CheckpointError, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
-CONTROLLERS = ["fnn", "pid", "ctc", "mrgs", "ffnn_pid"]
+CONTROLLERS = ["fnn", "pid", "fgs_pid", "ctc", "mrgs", "ffnn_pid", "ffnn"]
 ERRORS = ["rmse", "max_abs_error", "iae", "ise", "itae"]
 TRACKING = ERRORS + ["effort", "peak_u", "saturation_fraction"]
 STEP = ["overshoot", "rise_time", "settling_time", "steady_state_error"]
@@ -130,12 +130,12 @@ def evaluations(request, run_dir, prepared, tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     ckpt = run_dir / "checkpoints" / "fngs.pt"
     jobs = {
-        "all": [f"run_dir={run_dir}", "scenario=all", "horizon=0.2"],
-        "case2": [f"run_dir={run_dir}", "scenario=case2_decoupling", "horizon=0.2"],
+        "all": [f"run_dir={run_dir}", "scenario=all", "horizon=0.2", "optimal=null"],
+        "case2": [f"run_dir={run_dir}", "scenario=case2_decoupling", "horizon=0.2", "optimal=null"],
         "case1": [f"run_dir={run_dir}", "horizon=0.3"],
-        "case3": [f"run_dir={run_dir}", "scenario=case3_step", "horizon=0.3"],
+        "case3": [f"run_dir={run_dir}", "scenario=case3_step", "horizon=0.3", "optimal=null"],
         "checkpoint": [f"checkpoint={ckpt}", "horizon=0.3"],
-        "robustness": [f"run_dir={run_dir}", "scenario=robustness", "horizon=0.2"],
+        "robustness": [f"run_dir={run_dir}", "scenario=robustness", "horizon=0.2", "optimal=null"],
         "wrong_scenario": [f"run_dir={run_dir}", "scenario=experiment_sine", "horizon=0.2"],
         "other_robot": [f"run_dir={prepared['other_robot']}", "horizon=0.2"],
         "evil": [f"run_dir={prepared['evil']}", "horizon=0.2"],
@@ -172,13 +172,17 @@ def load_json(path: Path):
     return json.loads(path.read_text())
 
 
-STEP_UNDEFINED = {"overshoot", "rise_time", "settling_time", "steady_state_error"}
+# NaN (JSON null) where undefined: a settling time past the horizon; the reversal error of a reference without a
+# velocity reversal (a 0.3 s slice of a 10 s sine has none), the lag of a response that does not move
+STEP_UNDEFINED = {"overshoot", "rise_time", "settling_time", "steady_state_error", "reversal_rmse",
+                  "reversal_max_error", "lag"}
 
 
 def check_result(result: dict, scenario: str, metrics: list[str]) -> None:
     assert result["scenario"] == scenario
     assert result["robot"] == "two_link"
-    assert list(result["controllers"]) == CONTROLLERS
+    names = list(result["controllers"])
+    assert names == CONTROLLERS + (["optimal"] if "optimal" in result else []), names
     for name, values in result["controllers"].items():
         for metric in metrics:
             assert metric in values, (name, metric)
@@ -202,8 +206,10 @@ def check_report(report: str, result: dict) -> None:
     assert lines[i + 1].startswith("|---|")
     rows = [line.split("|")[1].strip() for line in lines[i + 2:i + 2 + len(CONTROLLERS)]]
     assert rows == CONTROLLERS, report
-    assert set(result["status"]) == set(CONTROLLERS), result.get("status")
-    tracking = {n: v for n, v in result["controllers"].items() if "lost" not in result["status"][n]}
+    assert set(result["status"]) == set(CONTROLLERS) | ({"optimal"} if "optimal" in result else set()), \
+        result.get("status")
+    tracking = {n: v for n, v in result["controllers"].items()
+                if "lost" not in result["status"][n] and n != "optimal"}  # the optimal row is no controller
     if not tracking:  # never a winner among controllers that all lost the reference
         assert any(line.startswith("Every controller lost the reference") for line in lines), report
         return
@@ -226,18 +232,24 @@ def check_png(path: Path) -> None:
 def test_case1_writes_every_output(evaluations):
     out = succeeded(evaluations, "case1")
     result = load_json(out / "metrics.json")
-    assert set(result) == {"scenario", "robot", "controllers", "status"}
+    assert set(result) == {"scenario", "robot", "controllers", "status", "optimal"}  # the optimal row by default
     check_result(result, "case1_sine", TRACKING)
+    assert set(result["optimal"]) == {"iterations", "converged", "tolerance", "method", "warm_start"}
+    best = result["controllers"]["optimal"]["rmse"]
+    for name in CONTROLLERS:  # the best achievable is no worse than any controller, joint by joint
+        assert all(o <= c for o, c in zip(best, result["controllers"][name]["rmse"])), name
+    assert "rmse/opt j0" in (out / "report.md").read_text()
     for values in result["controllers"].values():
         assert not set(values) & set(STEP) and "coupling_index" not in values
 
     with open(out / "metrics.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0] == ["scenario", "robot", "controller", "metric", "j0", "j1"]
-    assert len(rows) == 1 + len(CONTROLLERS) * len(TRACKING)
+    assert len(rows) == 1 + sum(len(values) for values in result["controllers"].values())
+    assert len(rows) > 1 + (len(CONTROLLERS) + 1) * len(TRACKING)  # and the reversal error and lag
     for scenario, robot, name, metric, *joints in rows[1:]:
         assert (scenario, robot) == ("case1_sine", "two_link")
-        assert [float(v) for v in joints] == result["controllers"][name][metric]
+        assert [None if v in ("", "nan") else float(v) for v in joints] == result["controllers"][name][metric]
 
     report = (out / "report.md").read_text()
     assert "## case1_sine" in report
@@ -287,7 +299,8 @@ def test_case3_step_metrics(evaluations):
             assert v is None or v <= 0.2 + 1e-9  # the step is at 0.1 s of the 0.3 s horizon
         # |r_final − q(T)| ≤ max |e| with r_final = 0.5 rad
         assert all(s <= m + 1e-12 for s, m in zip(values["steady_state_error"], values["max_abs_error"]))
-        assert all(m >= 0.5 - 1e-9 for m in values["max_abs_error"])  # e = 0.5 rad right after the step
+        if name != "ffnn":  # feedback holds q(0.1 s) = 0; the FF-NN alone drifts (its bias) before the step
+            assert all(m >= 0.5 - 1e-9 for m in values["max_abs_error"])  # e = 0.5 rad right after the step
     report = (out / "report.md").read_text()
     assert "overshoot j0 [%]" in report and "settling_time j1 [s]" in report
     check_report(report, result)

@@ -22,6 +22,7 @@ the closed-form bound), so the file runs in about 20 s on 2 cores.
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -279,7 +280,8 @@ def test_evaluate_scenario_adds_the_optimal_row(with_optimal):
     assert result["optimal"]["warm_start"] in ("flat", "pid")  # pid: the lowest RMSE of the two
     assert result["status"]["optimal"] == "ok" and "optimal" in result["trajectories"]
     assert max(row["rmse"]) < min(min(result["controllers"][n]["rmse"]) for n in ("pid", "soft"))
-    assert result["controllers"]["pid"] == plain["controllers"]["pid"]  # the controllers' rows are unchanged
+    # the controllers' rows are unchanged (compared as JSON: NaN, e.g. no velocity reversal, equals itself)
+    assert json.dumps(result["controllers"]["pid"]) == json.dumps(plain["controllers"]["pid"])
     assert set(finished_controllers(result)) == {"pid", "soft"}
 
 

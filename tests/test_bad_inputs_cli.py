@@ -133,6 +133,10 @@ def test_the_default_config_passes():
     ("compile", "yes", "config key compile is 'yes'"),
     ("num_threads", 0, "config key num_threads"),
     ("dtype", "float16", "config key dtype"),
+    ("optimal", {"max_iterations": 0}, "config key optimal is {'max_iterations': 0}; allowed: null or"),
+    ("optimal", {"tolerance": -1.0}, "config key optimal is {'tolerance': -1.0}"),
+    ("optimal", {"iterations": 5}, "config key optimal is {'iterations': 5}"),
+    ("optimal", True, "config key optimal is True"),
 ])
 def test_bad_evaluate_config_is_refused(key, value, expected):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):

@@ -12,7 +12,7 @@ A claim whose scenario or controller is missing from the results is reported as 
 A claim where the proposed controller sits at its actuator limit more than half of the time says
 so, because then the limit, not the controller, decides.
 
-    python -m fnn_torch.claims --simulation outputs/evaluate/<sim> --experiment outputs/evaluate/<exp>
+    python -m fnn_torch.claims --simulation outputs/evaluate/<sim> --experiment outputs/evaluate/<exp> [<exp2> ...]
 """
 
 from __future__ import annotations
@@ -173,10 +173,20 @@ def _needs(claim: Claim, runs: dict[str, list[dict]]) -> str | None:
     return None
 
 
-def paper_claims(simulation: dict | None, experiment: dict | None) -> list[dict]:
-    """One row per claim of :data:`CLAIMS`: intervals per joint, verdict, saturation note."""
-    parts = {"simulation": runs_by_scenario(simulation) if simulation else {},
-             "experiment": runs_by_scenario(experiment) if experiment else {}}
+def _merged(metrics) -> dict[str, list[dict]]:
+    """runs_by_scenario of one metrics dict or of several (evaluations of different scenarios)."""
+    out: dict[str, list[dict]] = {}
+    for m in ([] if metrics is None else [metrics] if isinstance(metrics, dict) else metrics):
+        out.update(runs_by_scenario(m))
+    return out
+
+
+def paper_claims(simulation, experiment) -> list[dict]:
+    """One row per claim of :data:`CLAIMS`: intervals per joint, verdict, saturation note.
+
+    ``simulation`` and ``experiment``: a ``metrics.json`` dict, a list of them (one evaluate.py call per
+    scenario), or None."""
+    parts = {"simulation": _merged(simulation), "experiment": _merged(experiment)}
     rows = []
     for claim in CLAIMS:
         runs = parts[claim.part]
@@ -213,9 +223,7 @@ def format_claims(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _load(path: str | None) -> dict | None:
-    if path is None:
-        return None
+def _load(path: str) -> dict:
     p = Path(path)
     p = p / "metrics.json" if p.is_dir() else p
     if not p.is_file():
@@ -225,11 +233,12 @@ def _load(path: str | None) -> dict | None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m fnn_torch.claims", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--simulation", help="evaluate.py output dir of the two-link runs (scenario=all)")
-    parser.add_argument("--experiment", help="evaluate.py output dir of the PUMA 560 experiment runs (scenario=all)")
+    parser.add_argument("--simulation", nargs="+", help="evaluate.py output dir(s) of the two-link runs")
+    parser.add_argument("--experiment", nargs="+", help="evaluate.py output dir(s) of the PUMA 560 experiment runs")
     parser.add_argument("--out", help="also write the table to this file")
     args = parser.parse_args(argv)
-    table = format_claims(paper_claims(_load(args.simulation), _load(args.experiment)))
+    table = format_claims(paper_claims([_load(d) for d in args.simulation or []],
+                                       [_load(d) for d in args.experiment or []]))
     print(table)
     if args.out:
         Path(args.out).write_text(table + "\n")

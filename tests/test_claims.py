@@ -119,3 +119,17 @@ def test_one_run_metrics_are_read_too():
     one = {"scenarios": [_result("case1_sine", {"fnn": {"rmse": [1.0]}}), _result("case3_step", {})]}
     assert sorted(runs_by_scenario(one)) == ["case1_sine", "case3_step"]
     assert list(runs_by_scenario(_result("case1_sine", {}))) == ["case1_sine"]
+
+
+def test_several_evaluations_of_one_part_are_merged(tmp_path, capsys):
+    """One evaluate.py call per scenario: the experiment's claims read both."""
+    sine = [[_result("experiment_sine", {"fnn": {"rmse": [0.03]}, "optimal": {"rmse": [0.01]}})] for _ in range(3)]
+    payload = [[_result("experiment_payload", {"fnn": {"rmse": [0.033]}})] for _ in range(3)]
+    for name, runs in (("sine", sine), ("payload", payload)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps(_metrics(runs)))
+    main(["--experiment", str(tmp_path / "sine"), str(tmp_path / "payload")])
+    rows = paper_claims(None, [_metrics(sine), _metrics(payload)])
+    assert _row(rows, "Fig. 12 (experiment)", "RMSE with / without the payload (proposed)")["verdict"] == "holds"
+    assert _row(rows, "issue target (experiment)", "RMSE proposed / optimal row")["verdict"] == "does not"
+    assert "| Fig. 12 (experiment) |" in capsys.readouterr().out

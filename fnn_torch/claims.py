@@ -10,7 +10,8 @@ the per-seed values with a Student-t 95 % interval (:mod:`fnn_torch.statistics`)
 
 A claim whose scenario or controller is missing from the results is reported as "not measured".
 A claim where the proposed controller sits at its actuator limit more than half of the time says
-so, because then the limit, not the controller, decides.
+so, with the optimal row's share: without an optimal row the limit decides; with one, its RMSE
+(the claims' "× optimal") says how much the limit leaves to the controller.
 
     python -m fnn_torch.claims --simulation outputs/evaluate/<sim> --experiment outputs/evaluate/<exp> [<exp2> ...]
 """
@@ -160,10 +161,25 @@ CLAIMS = (
 )
 
 
-def _saturation(runs: dict[str, list[dict]], scenarios) -> float | None:
-    values = [v for s in scenarios for r in runs.get(s, []) for v in
-              ((r["controllers"].get(MAIN) or {}).get("saturation_fraction") or []) if v is not None]
-    return max(values) if values else None
+def _saturation(runs: dict[str, list[dict]], scenarios, name: str = MAIN) -> float | None:
+    """The mean over runs of ``name``'s most saturated joint, in the claim's scenarios."""
+    values = [max(v for v in sat if v is not None) for s in scenarios for r in runs.get(s, [])
+              if (sat := (r["controllers"].get(name) or {}).get("saturation_fraction")) and any(
+                  v is not None for v in sat)]
+    return sum(values) / len(values) if values else None
+
+
+def _saturation_note(runs: dict[str, list[dict]], scenarios) -> str:
+    """Facts, when the proposed controller sits at its limit most of the time: how often, and the optimal row's
+    share (an optimal row as saturated but far better says the controller decides, not the limit)."""
+    sat = _saturation(runs, scenarios)
+    if sat is None or sat <= SATURATED:
+        return ""
+    best = _saturation(runs, scenarios, "optimal")
+    if best is None:
+        return f"the proposed controller is at its actuator limit {100 * sat:.0f} % of the time: the limit decides"
+    return (f"the proposed controller is at its actuator limit {100 * sat:.0f} % of the time, "
+            f"the optimal row {100 * best:.0f} %")
 
 
 def _needs(claim: Claim, runs: dict[str, list[dict]]) -> str | None:
@@ -197,9 +213,7 @@ def paper_claims(simulation, experiment) -> list[dict]:
             continue
         intervals = [i for i in claim.measure(runs) if i.n > 0]
         verdict = judge(intervals, claim.bound)
-        sat = _saturation(runs, claim.scenarios)
-        note = (f"the proposed controller is at its actuator limit {100 * sat:.0f} % of the time: the limit decides"
-                if sat is not None and sat > SATURATED else "")
+        note = _saturation_note(runs, claim.scenarios)
         rows.append({**row, "intervals": [i.as_dict() for i in intervals], "verdict": verdict, "note": note,
                      "runs": len(runs[claim.scenarios[0]])})
     return rows

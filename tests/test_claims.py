@@ -72,7 +72,7 @@ def test_step_claims_and_the_saturation_note():
     assert _row(rows, "Fig. 8 (case 3)", "2 % settling time proposed / tuned PID")["verdict"].startswith("holds")
     mrgs = _row(rows, "Fig. 8 (case 3)", "2 % settling time proposed / MRGS")
     assert mrgs["verdict"] == "does not" and mrgs["intervals"][0]["mean"] == pytest.approx(1.2)
-    assert "actuator limit 70 %" in mrgs["note"]
+    assert mrgs["note"] == "the proposed controller is at its actuator limit 70 % of the time: the limit decides"
 
 
 def test_experiment_claims_payload_lag_reversal_optimal():
@@ -133,3 +133,13 @@ def test_several_evaluations_of_one_part_are_merged(tmp_path, capsys):
     assert _row(rows, "Fig. 12 (experiment)", "RMSE with / without the payload (proposed)")["verdict"] == "holds"
     assert _row(rows, "issue target (experiment)", "RMSE proposed / optimal row")["verdict"] == "does not"
     assert "| Fig. 12 (experiment) |" in capsys.readouterr().out
+
+
+def test_saturation_note_gives_the_optimal_rows_share():
+    sat = [[_result("experiment_sine", {"fnn": {"rmse": [0.04], "saturation_fraction": [0.5 + 0.02 * i]},
+                                        "optimal": {"rmse": [0.002], "saturation_fraction": [0.49]}})]
+           for i in range(5)]
+    row = _row(paper_claims(None, _metrics(sat)), "issue target (experiment)", "RMSE proposed / optimal row")
+    assert row["verdict"] == "does not" and row["intervals"][0]["mean"] == pytest.approx(20.0)
+    # the mean over seeds (54 %), not the worst seed; with the optimal row's share, no "the limit decides"
+    assert row["note"] == "the proposed controller is at its actuator limit 54 % of the time, the optimal row 49 %"

@@ -97,6 +97,7 @@ class Claim:
     quantity: str  # what is measured, in words
     bound: float  # the claim holds when the quantity is below it
     measure: Callable[[dict[str, list[dict]]], list[Interval]]  # per joint
+    undefined_fails: bool = False  # a seed without a value (a step that never settles) fails the claim
 
 
 def _on(scenario: str, value) -> Callable[[dict[str, list[dict]]], list[Interval]]:
@@ -140,9 +141,11 @@ CLAIMS = (
     Claim("Fig. 8 (case 3)", "the 0.5 rad step starts up without overshoot (≤ 5 %)", "simulation", ("case3_step",),
           "overshoot of the proposed controller [%]", 5.0, _on("case3_step", _metric(MAIN, "overshoot"))),
     Claim("Fig. 8 (case 3)", "the start-up is favorable against model-referenced GS", "simulation", ("case3_step",),
-          "2 % settling time proposed / MRGS", 1.0, _on("case3_step", _ratio(MAIN, "mrgs", "settling_time"))),
+          "2 % settling time proposed / MRGS", 1.0, _on("case3_step", _ratio(MAIN, "mrgs", "settling_time")),
+          undefined_fails=True),
     Claim("Fig. 8 (case 3)", "the start-up is favorable against PID", "simulation", ("case3_step",),
-          "2 % settling time proposed / tuned PID", 1.0, _on("case3_step", _ratio(MAIN, "pid", "settling_time"))),
+          "2 % settling time proposed / tuned PID", 1.0, _on("case3_step", _ratio(MAIN, "pid", "settling_time")),
+          undefined_fails=True),
     Claim("robustness grid", "payload, friction and inertia changes are absorbed (worst cell ≤ 2× nominal)",
           "simulation", ("robustness",), "worst grid RMSE / nominal-point RMSE (proposed)", 2.0,
           _on("robustness", lambda r, j: _worst_cell(r, j) if j == 0 else None)),
@@ -214,15 +217,26 @@ def paper_claims(simulation, experiment) -> list[dict]:
         intervals = [i for i in claim.measure(runs) if i.n > 0]
         verdict = judge(intervals, claim.bound)
         note = _saturation_note(runs, claim.scenarios)
+        seeds = len(runs[claim.scenarios[0]])
+        short = [j for j, i in enumerate(claim.measure(runs)) if i.n < seeds]
+        if claim.undefined_fails and short:
+            verdict = "does not"
+            note = "; ".join(filter(None, [f"joint(s) {', '.join(f'j{j}' for j in short)} undefined in some seeds "
+                                           "(never within the band before the horizon)", note]))
         rows.append({**row, "intervals": [i.as_dict() for i in intervals], "verdict": verdict, "note": note,
                      "runs": len(runs[claim.scenarios[0]])})
     return rows
 
 
-def _interval(i: dict) -> str:
+def _interval(i: dict, seeds: int = 0) -> str:
+    of = f" (n = {i['n']})" if i["n"] < seeds or i["n"] < 2 else ""
     if i["n"] < 2:
-        return f"{i['mean']:.3g} (n = {i['n']})"
-    return f"{i['mean']:.3g} [{i['low']:.3g}, {i['high']:.3g}]"
+        return f"{i['mean']:.3g}{of}"
+    return f"{i['mean']:.3g} [{i['low']:.3g}, {i['high']:.3g}]{of}"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")  # a literal | (as in |lag|) would split the Markdown cell
 
 
 def format_claims(rows: list[dict]) -> str:
@@ -230,10 +244,10 @@ def format_claims(rows: list[dict]) -> str:
     lines = ["| paper | claim | measured quantity | mean [95 % interval] per joint | bound | seeds | verdict |",
              "|---|---|---|---|---:|---:|---|"]
     for r in rows:
-        measured = "; ".join(f"j{j}: {_interval(i)}" for j, i in enumerate(r["intervals"])) or "—"
+        measured = "; ".join(f"j{j}: {_interval(i, r.get('runs', 0))}" for j, i in enumerate(r["intervals"])) or "—"
         verdict = r["verdict"] + (f" ({r['note']})" if r["note"] else "")
-        lines.append(f"| {r['source']} | {r['claim']} | {r['quantity']} | {measured} | {r['bound']:g} | "
-                     f"{r.get('runs', 0)} | {verdict} |")
+        lines.append(f"| {_cell(r['source'])} | {_cell(r['claim'])} | {_cell(r['quantity'])} | {measured} | "
+                     f"{r['bound']:g} | {r.get('runs', 0)} | {_cell(verdict)} |")
     return "\n".join(lines)
 
 

@@ -143,3 +143,21 @@ def test_saturation_note_gives_the_optimal_rows_share():
     assert row["verdict"] == "does not" and row["intervals"][0]["mean"] == pytest.approx(20.0)
     # the mean over seeds (54 %), not the worst seed; with the optimal row's share, no "the limit decides"
     assert row["note"] == "the proposed controller is at its actuator limit 54 % of the time, the optimal row 49 %"
+
+
+def test_a_step_that_never_settles_fails_the_settling_claims():
+    runs = [[_result("case3_step", {
+        "fnn": {"rmse": [0.1], "overshoot": [2.0], "settling_time": [0.2 if i < 3 else None]},
+        "pid": {"rmse": [0.1], "overshoot": [20.0], "settling_time": [0.6]},
+        "mrgs": {"rmse": [0.1], "overshoot": [1.0], "settling_time": [0.5]}})] for i in range(5)]
+    rows = paper_claims(_metrics(runs), None)
+    pid = _row(rows, "Fig. 8 (case 3)", "2 % settling time proposed / tuned PID")
+    assert pid["intervals"][0]["n"] == 3 and pid["intervals"][0]["high"] < 1  # the 3 seeds that settled are faster
+    assert pid["verdict"] == "does not" and "j0 undefined in some seeds" in pid["note"]
+    assert "0.333 [0.333, 0.333] (n = 3)" in format_claims(rows)
+
+
+def test_pipes_in_cells_are_escaped():
+    table = format_claims(paper_claims(None, None))
+    lag = [line for line in table.splitlines() if line.startswith("| Fig. 10")][0]
+    assert "\\|lag\\| FF-NN alone" in lag and lag.replace("\\|", "").count("|") == 8

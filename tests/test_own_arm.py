@@ -77,7 +77,7 @@ def test_without_actuator_yaml_every_controller_loses_and_the_table_says_so(arm_
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "python -m fnn_torch.actuators" in proc.stderr, "no warning about the missing actuator YAML"
     states = statuses(proc.stdout)
-    assert set(states) == {"fnn", "pid", "ctc", "mrgs", "ffnn_pid"}, proc.stdout[-3000:]
+    assert set(states) == {"fnn", "pid", "fgs_pid", "ctc", "mrgs", "ffnn_pid", "ffnn"}, proc.stdout[-3000:]
     assert all("lost j1" in s and "saturated" in s for s in states.values()), states
     assert "Every controller lost the reference" in proc.stdout and "better" not in proc.stdout.split(
         "Every controller lost")[1].replace("none is better", "")

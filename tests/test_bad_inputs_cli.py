@@ -97,7 +97,7 @@ CONFIG_CASES = [
      "scenario experiment_sine is defined for robot ['puma560', 'one_link'], not 'two_link'"),
     (["task.home=middle"], "task.home is 'middle'; allowed: one of zero, mid_range"),
     (["robot=puma560", "scenario=arm_sine", "~task.reference", "+task.reference={kind:sine,amplitude:2.0,omega:1.0}"],
-     "task.reference (task.home: zero): the reference of joint joint3 reaches 2 rad, beyond its upper limit"),
+     "task.reference (task.home: zero): the reference of joint joint3 reaches 1.683 rad, beyond its upper limit"),
 ]
 if not __import__("torch").cuda.is_available():
     CONFIG_CASES.append((["device=cuda"], "device is 'cuda', but CUDA is not available here"))

@@ -3,7 +3,10 @@
 A stage reads the run's progress (``last.pt``): a finished stage loads its checkpoint, a stage
 stopped midway continues from the weights, optimizer and RNG state saved there, any other starts
 afresh. TensorBoard's x-axis runs through the stages in order (:class:`Plan`): stage 1's
-iterations, then the main controller's epochs, then the PID baseline's.
+iterations, then the main controller's epochs, then the PID baseline's, then the fuzzy PID's.
+Training seeds: epoch e of the main controller draws from ``seed·100003 + e``, the PID's from
+``+ 50000 + e``, the fuzzy PID's from ``+ 70000 + e``; the held-out validation set from
+:data:`VALIDATION_SEED` (``+ 90000``), the same for all three.
 """
 
 from __future__ import annotations

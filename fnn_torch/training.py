@@ -8,8 +8,11 @@ generalised to the multivariable arm, ``u = q + (τ/(K_τ K_a) + K_v q̇)/K_p`` 
 
 Stage 2 (eq. 28): back-propagation through the closed-loop rollout over a batch of references
 and randomized plants, loss ``E_p = ½ e_p²`` averaged over time, batch and joints (+ optional
-effort penalty), gradient clipping, truncated BPTT / checkpointing for bounded memory. The PID
-baseline is tuned by the same function with the same loss and budget.
+effort penalty), or the relative form that divides each reference's error by its own size
+(:func:`reference_size`), gradient clipping, a learning-rate schedule (:func:`learning_rate`),
+truncated BPTT / checkpointing for bounded memory, and the loss on a held-out set
+(:meth:`ClosedLoopTrainer.validation_loss`) that picks the best epoch. The PID baselines are tuned
+by the same function with the same loss and budget.
 
 Every epoch draws its references and plants from ``seed + epoch``, so an interrupted run resumed
 from its last checkpoint reproduces the uninterrupted one.

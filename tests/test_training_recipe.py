@@ -177,3 +177,15 @@ def test_lr_follows_the_schedule_on_tensorboard(smoke_run):
     logged = [e.value for e in accumulator(run / "tb").Scalars("fngs/lr")]
     expected = [learning_rate(t["fngs"]["lr"], e, 6, "cosine", t["lr_final"]) for e in range(6)]
     assert logged == pytest.approx(expected, rel=1e-6)
+
+
+def test_the_sweep_objective_is_the_held_out_loss_not_an_evaluation_rmse(smoke_run):
+    """What train.py returns (an Optuna sweep minimises it) and logs as hparam/val_loss: the main controller's
+    validation loss; the evaluation RMSE is logged apart, for reading only."""
+    run, _ = smoke_run
+    val_loss = load_checkpoint(run / "checkpoints" / "fngs.pt")["metrics"]["val_loss"]
+    hp = accumulator(run / "tb" / "hparams")
+    (objective,) = hp.Scalars("hparam/val_loss")
+    (eval_rmse,) = hp.Scalars("hparam/eval_rmse")
+    assert objective.value == pytest.approx(val_loss, rel=1e-6)
+    assert eval_rmse.value != pytest.approx(val_loss, rel=1e-3)

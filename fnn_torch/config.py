@@ -9,7 +9,6 @@ setup both entry scripts share. Every error is a one-line :class:`ConfigError` n
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from .evaluation import HOMES, Scenario, check_limits, home_pose, scenario_appli
 from .friction import FRICTION_MODELS
 from .integrators import INTEGRATORS
 from .plant import Plant, PlantRandomization, make_plant
-from .reference import REFERENCES, Reference, make_reference, time_grid
+from .reference import REFERENCES, Reference, make_reference, reference_parameters, time_grid
 from .registry import BASELINES, CONTROLLERS, CTCSection, FGSPIDSection, MRGSSection, PIDSection, controller_spec
 from .robot import RobotModel, load_robot
 from .rollout import COMPILE_MODES
@@ -433,7 +432,7 @@ def reference(section: dict, horizon: float, dt: float, exp: Experiment, batch: 
     """A reference from a ``{kind, **params}`` section on the time grid ``0:dt:horizon``, about the ``home`` pose."""
     params = dict(section)
     kind = params.pop("kind")
-    if seed is not None and "seed" in inspect.signature(REFERENCES[kind]).parameters:  # a random generator
+    if seed is not None and "seed" in reference_parameters(kind):  # a random generator
         params["seed"] = seed
     t = time_grid(horizon, dt, dtype=exp.dtype, device=exp.device)
     ref = make_reference(kind, t, batch=batch, dof=exp.dof, **params)

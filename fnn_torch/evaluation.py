@@ -30,7 +30,8 @@ from .rollout import SimulationError, Trajectory, simulate
 
 __all__ = ["Scenario", "scenario_reference", "run_controllers", "trajectory_metrics", "evaluate_scenario",
            "robustness_grid", "format_table", "finished_controllers", "divergence_reason", "DEFAULT_TABLE_METRICS",
-           "GRID_AXES", "HOMES", "home_pose", "check_limits", "status", "verdict", "scenario_applies"]
+           "GRID_AXES", "HOMES", "home_pose", "scenario_plant", "mean_rmse", "check_limits", "status", "verdict",
+           "scenario_applies"]
 
 DEFAULT_TABLE_METRICS = ("rmse", "max_abs_error", "iae", "effort", "saturation_fraction")
 HOMES = ("zero", "mid_range")
@@ -100,6 +101,18 @@ def scenario_reference(scenario: Scenario, dof: int, control_dt: float, dtype=to
         ref = Reference(ref.t, ref.q + home_pose(robot, scenario.home).to(ref.q), ref.qd, ref.qdd)
     check_limits(ref, robot, f"scenario {scenario.name}")
     return ref
+
+
+def scenario_plant(scenario: Scenario, plant: Plant) -> Plant:
+    """The true plant of ``scenario``: ``plant`` with the scenario's payload at the tool (itself without one)."""
+    if not scenario.payload:
+        return plant
+    return dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
+
+
+def mean_rmse(controllers: dict) -> dict[str, float]:
+    """``{name: RMSE averaged over the joints}`` of ``{name: {"rmse": [per joint], ...}}``."""
+    return {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in controllers.items()}
 
 
 def standstill_rmse(reference: Reference) -> torch.Tensor:
@@ -207,8 +220,7 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
             raise ValueError(f"unknown optimal option(s) {unknown}; allowed: {', '.join(OPTIMAL_OPTIONS)}")
         if OPTIMAL in controllers:
             raise ValueError(f"a controller is named {OPTIMAL!r}, the name of the optimal row; rename it")
-    if scenario.payload:
-        plant = dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
+    plant = scenario_plant(scenario, plant)
     r = plant.robot
     control_dt = rollout.pop("control_dt", 2e-3)
     ref = scenario_reference(scenario, r.dof, control_dt, r.dtype, r.device, robot=r)
@@ -249,7 +261,7 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
 
 def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout, cache=None) -> None:
     """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
-    rmse = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in result["controllers"].items() if n in trajs}
+    rmse = mean_rmse({n: v for n, v in result["controllers"].items() if n in trajs})
     start = min(rmse, key=rmse.get) if rmse else None
     timing = {k: rollout[k] for k in ("dt", "integrator", "q0", "qd0", "seed") if k in rollout}
     result["controllers"][OPTIMAL] = None
@@ -426,7 +438,7 @@ def verdict(result: dict) -> str:
     if not tracking:
         return ("Every controller lost the reference (RMSE above that of not moving): none is better here." + limit
                 + _versus_optimal(result, finished))
-    mean = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in tracking.items()}
+    mean = mean_rmse(tracking)
     best = min(mean, key=mean.get)
     sentence = f"Lowest mean RMSE: **{best}** ({mean[best]:.3g} rad)."
     if "fnn" in mean and "pid" in mean and mean["fnn"] > 0:
@@ -442,7 +454,7 @@ def _versus_optimal(result: dict, candidates: dict) -> str:
     """" The best controller is X× the best achievable (optimal row)." when the row exists and finished."""
     if not (OPTIMAL in result and OPTIMAL in result["controllers"]) or OPTIMAL in result.get("diverged", {}):
         return ""
-    mean = {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in candidates.items()}
+    mean = mean_rmse(candidates)
     if not mean:
         return ""
     best = min(mean, key=mean.get)

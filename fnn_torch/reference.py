@@ -46,6 +46,7 @@ __all__ = [
     "MIX_FAMILIES",
     "REFERENCES",
     "make_reference",
+    "reference_parameters",
     "concat_batch",
 ]
 
@@ -553,6 +554,11 @@ REFERENCES = {
 
 def _parameters(generator) -> list[str]:
     return [p for p in inspect.signature(generator).parameters if p not in ("t", "batch", "dof")]
+
+
+def reference_parameters(kind: str) -> list[str]:
+    """The config parameters of generator ``kind`` (``seed`` among them for the random ones)."""
+    return _parameters(REFERENCES[kind])
 
 
 def make_reference(kind: str, t: torch.Tensor, batch: int = 1, dof: int = 1, **params) -> Reference:

@@ -11,7 +11,6 @@ Training seeds: epoch e of the main controller draws from ``seed·100003 + e``, 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -19,7 +18,7 @@ from tqdm import tqdm
 
 from . import figures
 from .config import Experiment, build_randomization, build_scenario, reference
-from .evaluation import scenario_reference
+from .evaluation import scenario_plant, scenario_reference
 from .fuzzy import FNGS
 from .plant import randomize_plant
 from .registry import build_ffnn
@@ -147,9 +146,7 @@ def _training_set(exp: Experiment, seed_offset: int):
     config, task, seed = exp.config, exp.config["task"], exp.config["seed"]
     if task["protocol"] == "paper":
         scenario = build_scenario(config["scenario"])
-        plant = exp.plant
-        if scenario.payload:
-            plant = dataclasses.replace(plant, robot=plant.robot.with_payload(scenario.payload))
+        plant = scenario_plant(scenario, exp.plant)
         target = scenario_reference(scenario, exp.dof, exp.control_dt, exp.dtype, exp.device, robot=exp.nominal)
         return (lambda epoch: plant), (lambda epoch: target)
     randomization = build_randomization(task["randomization"])

@@ -1,0 +1,57 @@
+"""python export.py — write a train.py run's controller as a self-contained real-time step (fnn_torch.export).
+
+    python export.py run_dir=outputs/train/two_link-paper_simulation/<time>                    # NumPy only
+    python export.py run_dir=<run> format=numba                                                # numba-compiled
+    python export.py run_dir=<run> controller=pid out=deploy/pid overwrite=true
+
+The export dir holds ``controller.py`` (NumPy, and numba for format=numba; no torch, no fnn_torch),
+``params.npz`` and ``manifest.json``; on the robot::
+
+    import sys; sys.path.insert(0, "<export dir>"); import controller
+    ctrl = controller.load()
+    u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)    # every dt s (manifest.json), holding the integral state
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from fnn_torch.cli import run_cli
+from fnn_torch.export import EXPORTABLE, FORMATS, ExportError, export_run
+from fnn_torch.schema import ConfigError
+
+
+def export(cfg: dict) -> Path:
+    if not cfg["run_dir"]:
+        raise ConfigError("give run_dir=<train run dir>")
+    if cfg["format"] not in FORMATS:
+        raise ConfigError(f"config key format is {cfg['format']!r}; choose one of {', '.join(FORMATS)}")
+    if cfg["controller"] is not None and cfg["controller"] not in EXPORTABLE:
+        raise ConfigError(f"config key controller is {cfg['controller']!r}; choose one of {', '.join(EXPORTABLE)} "
+                          "(null: the run's main controller)")
+    if not isinstance(cfg["overwrite"], bool):
+        raise ConfigError(f"config key overwrite is {cfg['overwrite']!r}; choose true or false")
+    try:
+        return export_run(cfg["run_dir"], cfg["format"], cfg["controller"], cfg["out"], overwrite=cfg["overwrite"])
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="export")
+def main(cfg: DictConfig) -> None:
+    out = export(OmegaConf.to_container(cfg, resolve=True))
+    m = json.loads((out / "manifest.json").read_text())
+    compiled = f", compiled in {m['compile_s']:.2f} s" if "compile_s" in m else ""
+    print(f"exported {m['controller']} ({m['mode']} mode, {m['dof']} joints {', '.join(m['joint_names'])}, "
+          f"dt = {m['dt']} s, u in {', '.join(sorted(set(m['u_units'])))}) as {m['format']}{compiled}")
+    print(f"  {out}/controller.py, params.npz, manifest.json")
+    print(f'  use: import sys; sys.path.insert(0, "{out}"); import controller; ctrl = controller.load(); '
+          "u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)")
+
+
+if __name__ == "__main__":
+    run_cli(main)

@@ -1,16 +1,17 @@
 """python train.py — offline training of the proposed controller and the tuned PID baseline (SPEC §6).
 
 Reads top to bottom: seed, build the arm and plant, stage 1 (FF-NN on the model's inverse
-dynamics, eq. 10-14), stage 2 (FN-GS by back-propagation through the closed loop, eq. 28), the
-PID baseline and the fuzzy gain-scheduled PID (Zhao et al. 1993) tuned with the same optimizer, loss and
-budget, then a closed-loop evaluation table
-on the default scenario (the evaluator's own code path). Every stage is "resume or run": a
+dynamics, eq. 10-14, or on the arm's measured logs with ``data=``), stage 2 (FN-GS by
+back-propagation through the closed loop, eq. 28), the PID baseline and the fuzzy gain-scheduled
+PID (Zhao et al. 1993) tuned with the same optimizer, loss and budget, then a closed-loop
+evaluation table on the default scenario (the evaluator's own code path). Every stage is "resume or run": a
 finished stage loads its checkpoint, a stopped one continues where ``last.pt`` left it.
 TensorBoard under ``<run>/tb``, checkpoints under ``<run>/checkpoints``.
 
     python train.py                                   # the paper's 2-link case
     python train.py robot=puma560 experiment=paper_experiment
     python train.py trainer=smoke                     # seconds
+    python train.py data=logs/                        # stage 1 on measured logs (fnn_torch/logs.py)
     python train.py resume=true hydra.run.dir=outputs/train/two_link-paper_simulation/<time>
 """
 
@@ -34,7 +35,8 @@ from fnn_torch.evaluation import evaluate_scenario, finished_controllers, format
 from fnn_torch.registry import build_pid, compared_controllers, controller_spec
 from fnn_torch.rollout import worth_compiling
 from fnn_torch.rundir import RunDir, removed_if_left_empty
-from fnn_torch.stages import Plan, hparams, rollout_options, train_closed_loop, train_ffnn
+from fnn_torch.schema import ConfigError
+from fnn_torch.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
 
 
 def seed_everything(seed: int) -> None:
@@ -65,6 +67,12 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
     scenario = build_scenario(config["scenario"])
     val_scenario = dataclasses.replace(scenario, horizon=min(scenario.horizon, trainer["val_horizon"]))
     val_ref = scenario_reference(val_scenario, exp.dof, exp.control_dt, exp.dtype, exp.device, robot=exp.nominal)
+    data = None  # stage 1 from measured logs: read and checked here, before the run dir is touched
+    if config["data"] is not None:
+        if not spec.uses_ffnn:
+            raise ConfigError(f"config key data is {config['data']!r}, but controller {main_name} has no FF-NN to fit "
+                              "to it (stage 1); use a controller with one (fnn, ffnn_pid, ffnn) or data=null")
+        data = log_samples(exp)
 
     # -- the run dir: locked, never clobbered, resumed only with its own config
     with RunDir(run_dir, config, exp.nominal.fingerprint()) as run:
@@ -81,7 +89,7 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=first if config["resume"] else None)
         try:
             # -- stage 1: FF-NN (eq. 10-14)
-            ffnn = train_ffnn(exp, run, writer, progress) if spec.uses_ffnn else None
+            ffnn = train_ffnn(exp, run, writer, progress, data) if spec.uses_ffnn else None
             if ffnn is not None:
                 ffnn.requires_grad_(False)
 

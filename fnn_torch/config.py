@@ -22,6 +22,7 @@ from .disturbance import DISTURBANCES, Disturbance
 from .evaluation import HOMES, Scenario, check_limits, home_pose, scenario_applies, scenario_reference
 from .friction import FRICTION_MODELS
 from .integrators import INTEGRATORS
+from .logs import LogSettings
 from .plant import Plant, PlantRandomization, make_plant
 from .reference import REFERENCES, Reference, make_reference, reference_parameters, time_grid
 from .registry import BASELINES, CONTROLLERS, CTCSection, FGSPIDSection, MRGSSection, PIDSection, controller_spec
@@ -207,12 +208,14 @@ class ScenarioSection:
 
 
 SECTIONS = {"robot": RobotSection, "plant": PlantSection, "baselines": BaselinesSection, "task": TaskSection,
-            "trainer": TrainerSection, "scenario": ScenarioSection}
+            "trainer": TrainerSection, "scenario": ScenarioSection, "logs": LogSettings}
 TOP_LEVEL = {
     "seed": seed_range(), "num_threads": at_least(1, optional=True),
     "device": rule(lambda v: isinstance(v, str) and v.split(":")[0] in ("cpu", "cuda", "mps"), "cpu, cuda or cuda:N"),
     "dtype": one_of(DTYPES), "resume": boolean(), "overwrite": boolean(),
     "experiment_name": rule(lambda v: isinstance(v, str) and v != "", "a non-empty string"),
+    "data": rule(lambda v: isinstance(v, str) and v != "",
+                 "a measured log (.csv, .npz) or a directory of them (fnn_torch/logs.py)", optional=True),
 }
 
 
@@ -245,6 +248,9 @@ def validate(cfg: dict, sections=None) -> dict:
             cfg[name] = check_section(cfg[name], controller_spec(cfg[name].get("name")).schema, "controller")
         else:
             cfg[name] = check_section(cfg[name], SECTIONS[name], name)
+    if "logs" in names and cfg["logs"]["order"] >= cfg["logs"]["window"]:
+        raise ConfigError(f"config key logs.order is {cfg['logs']['order']}; allowed: an integer in [2, logs.window) "
+                          f"= [2, {cfg['logs']['window']})")
     if "trainer" in names:
         t = cfg["trainer"]
         if not _multiple(t["dt"], t["control_dt"]):

@@ -101,6 +101,20 @@ class Plant:
         lim = self.torque_limit
         return torch.clamp(tau, -lim, lim)
 
+    def saturated(self, u: torch.Tensor, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """Where the actuator is at a limit for output u (bool, (..., n)): there τ is no longer the inverse model's.
+
+        Servo mode: the amplifier voltage at its limit (or the torque at the torque limit); torque
+        mode: the command at or beyond the torque limit. Dead zones do not count.
+        """
+        lim = self.torque_limit
+        if self.mode == "servo":
+            v_max = torch.clamp(self.robot.actuators.voltage_limit, max=self.servo.voltage_limit)
+            s = self.servo
+            raw = s.ka * (s.kp * (deadzone(u - q, self.deadzone) if self.deadzone > 0 else u - q) - s.kv * qd)
+            return (raw.abs() >= v_max) | ((self.robot.actuators.motor_constant * raw).abs() >= lim)
+        return u.abs() >= lim
+
     def acceleration(self, q, qd, u, disturbance=None, friction: FrictionParams | None = None):
         """(q̈, τ): joint accelerations under the actuator torque τ, friction and T_d."""
         tau = self.actuator_torque(u, q, qd)

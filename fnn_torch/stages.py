@@ -20,6 +20,7 @@ from . import figures
 from .config import Experiment, build_randomization, build_scenario, reference
 from .evaluation import scenario_plant, scenario_reference
 from .fuzzy import FNGS
+from .logs import LogError, load_logs, samples
 from .plant import randomize_plant
 from .registry import build_ffnn
 from .rollout import simulate
@@ -27,7 +28,7 @@ from .rundir import STAGES, RunDir
 from .serialization import kind_of
 from .training import ClosedLoopTrainer, ffnn_targets, fit_ffnn
 
-__all__ = ["Plan", "finished", "train_ffnn", "train_closed_loop", "hparams"]
+__all__ = ["Plan", "finished", "log_samples", "train_ffnn", "train_closed_loop", "hparams"]
 
 
 @dataclass(frozen=True)
@@ -76,17 +77,59 @@ def _save_progress(run: RunDir, writer, stage: str, done: int, module=None, opti
 
 
 # -- stage 1 ----------------------------------------------------------------------------------------
-def train_ffnn(exp: Experiment, run: RunDir, writer, progress: dict):
-    """Stage 1 (eq. 10-14): the FF-NN on samples (r, ṙ, r̈) of random smooth references and the input realising them."""
+def log_samples(exp: Experiment):
+    """Stage 1's samples from the measured logs of ``data=``: (fit, held_out) :class:`~fnn_torch.logs.Motion`.
+
+    The logs are read and checked (one-line errors naming file and row), differentiated by
+    Savitzky–Golay (``logs.window``, ``logs.order``) and split in time (``logs.held_out``); with
+    ``logs.exclude_saturated`` the samples where any joint's actuator sat at its limit are dropped,
+    since there the input no longer realises the motion. Called before the run dir is touched.
+    """
+    config, settings = exp.config, exp.config["logs"]
+    runs = load_logs(config["data"], joints=exp.nominal.joint_names, dof=exp.dof)
+    fit, held_out = samples(runs, settings["window"], settings["order"], settings["velocity"], settings["held_out"],
+                            settings["input_delay"])
+    parts = []
+    for name, part in (("fit", fit), ("held-out", held_out)):
+        if part is not None and settings["exclude_saturated"]:
+            plant = exp.plant.to(dtype=part.q.dtype)
+            keep = ~plant.saturated(part.u_raw, part.q_raw, part.qd).any(-1)
+            if not bool(keep.any()):
+                raise LogError(f"log {config['data']}: every {name} sample has an actuator at its limit; nothing "
+                               "to fit (set logs.exclude_saturated=false to fit them anyway)")
+            part = part.select(keep)
+        parts.append(part)
+    return tuple(None if p is None else p.to(dtype=exp.dtype, device=exp.device) for p in parts)
+
+
+def _model_samples(exp: Experiment):
+    """Stage 1's samples from the model: (r, ṙ, r̈) of one long random smooth reference and the input realising it."""
+    config, task = exp.config, exp.config["task"]
+    ref = reference(task["ffnn_reference"], task["ffnn_samples"] * 0.01 - 0.01, 0.01, exp, batch=1,
+                    seed=config["seed"], home=task["home"])
+    q, qd, qdd = (x[:, 0] for x in (ref.q, ref.qd, ref.qdd))  # (N, n), one long reference 10 ms apart
+    with torch.no_grad():
+        target = ffnn_targets(exp.plant, q, qd, qdd, config["controller"]["ffnn"]["target"])
+    return q, qd, qdd, target
+
+
+def train_ffnn(exp: Experiment, run: RunDir, writer, progress: dict, data=None):
+    """Stage 1 (eq. 10-14): the FF-NN on samples (r, ṙ, r̈) and the plant input Φ realising them.
+
+    The samples come from the model (random smooth references, :func:`_model_samples`) or, with
+    ``data`` = (fit, held_out) from :func:`log_samples`, from the arm's measured logs: the
+    smoothed motion and the logged input. The held-out part's RMSE is logged as ``ffnn/val_rmse``.
+    """
     if finished(progress, "ffnn"):
         return run.load_module("ffnn", "ffnn", exp.dof)
     config, fit = exp.config, exp.config["trainer"]["ffnn"]
-    section, task, seed = config["controller"]["ffnn"], config["task"], config["seed"]
-    ref = reference(task["ffnn_reference"], task["ffnn_samples"] * 0.01 - 0.01, 0.01, exp, batch=1, seed=seed,
-                    home=task["home"])
-    q, qd, qdd = (x[:, 0] for x in (ref.q, ref.qd, ref.qdd))  # (N, n), one long reference 10 ms apart
-    with torch.no_grad():
-        target = ffnn_targets(exp.plant, q, qd, qdd, section["target"])
+    section, seed = config["controller"]["ffnn"], config["seed"]
+    held_out = None
+    if data is None:
+        q, qd, qdd, target = _model_samples(exp)
+    else:
+        (measured, held_out) = data
+        q, qd, qdd, target = measured.q, measured.qd, measured.qdd, measured.u
     input_scale = torch.stack([q, qd, qdd], -1).std(0).clamp_min(1e-6)  # (n, 3)
     if section["all_joints"]:
         input_scale = input_scale.transpose(0, 1).reshape(1, 3 * exp.dof).expand(exp.dof, 3 * exp.dof)
@@ -114,7 +157,19 @@ def train_ffnn(exp: Experiment, run: RunDir, writer, progress: dict):
         if end < iterations:
             _save_progress(run, writer, "ffnn", end, ffnn, optimizer)
     bar.close()
-    run.save_module("ffnn", ffnn, {"stage": "ffnn", "iterations": iterations})
+    metrics = {}
+    if data is not None:
+        metrics = {"data": str(config["data"]), "samples": int(q.shape[0])}
+        if held_out is not None:
+            with torch.no_grad():
+                err = ffnn(held_out.q, held_out.qd, held_out.qdd) - held_out.u
+            rmse = err.pow(2).mean(0).sqrt()
+            metrics.update(held_out_samples=int(err.shape[0]), held_out_rmse=rmse.tolist())
+            for j, v in enumerate(rmse.tolist()):
+                writer.add_scalar(f"ffnn/val_rmse_j{j}", v, max(iterations - 1, 0))
+            print("FF-NN from logs: held-out RMSE " + ", ".join(f"j{j} {v:.4g}" for j, v in enumerate(rmse.tolist()))
+                  + f" ({err.shape[0]} samples, {q.shape[0]} fitted)")
+    run.save_module("ffnn", ffnn, {"stage": "ffnn", "iterations": iterations}, metrics)
     _save_progress(run, writer, "main", 0)
     if ffnn.activation == "linear":
         offsets = ffnn.effective_offset().tolist()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -403,6 +404,9 @@ def test_realtime_loop_example_reports_its_stats(exports):
     proc = subprocess.run([sys.executable, "examples/realtime_loop.py", "--export", str(out), "--duration", "0.5"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    for word in ("jitter", "p50", "p99", "max", "deadline misses", "RMSE"):
+    for word in ("period jitter", "p50", "p99", "max", "deadline misses", "controller step"):
         assert word in proc.stdout, proc.stdout
-    assert math.isfinite(float(proc.stdout.split("RMSE")[-1].split()[1].strip(",")))
+    assert re.search(r"500 Hz for 0.5 s: 250 periods", proc.stdout), proc.stdout
+    assert re.search(r"deadline misses: \d+ of 250", proc.stdout), proc.stdout
+    rmse = re.search(r"tracking RMSE = (\S+) rad", proc.stdout)
+    assert rmse and math.isfinite(float(rmse.group(1))), proc.stdout

@@ -18,8 +18,9 @@ rounding (float64): the same operations in the same order, except the RNEA, whos
 Exportable (SPEC §5): the proposed ``FNNController`` (FF-NN linear or tanh, per joint or all joints,
 with or without bias; FN-GS with Gaussian, bell or triangular memberships, Table 1 or full PID rules,
 integral and output limits; torque mode with the decoupling ``τ = FFNN + M̂(q) u_FN`` or with the nominal
-bias ``τ = FFNN + RNEA(q, q̇, u_FN)``, servo mode ``u = u_FF + u_FN``), FF-NN + PID, the FF-NN alone and the
-tuned PID. The decoupling runs the RNEA (RBDA §5.3) on the nominal model's full tree: revolute and
+bias ``τ = FFNN + RNEA(q, q̇, u_FN)``, servo mode ``u = u_FF + u_FN``), FF-NN + PID, the FF-NN alone, the
+tuned PID and the fuzzy gain-scheduled PID (singleton or paper defuzzification). Not exported: computed
+torque and model-referenced GS (``ctc``, ``mrgs``) and the ``TorqueToServo`` wrapper. The decoupling runs the RNEA (RBDA §5.3) on the nominal model's full tree: revolute and
 prismatic joints, fixed links already merged, locked joints already welded, mimic joints through
 ``q_full = J q + o`` and ``τ = Jᵀ τ_full``, armature on the diagonal.
 """
@@ -43,6 +44,7 @@ import torch
 from .controllers import TunablePID
 from .ffnn import FFNN
 from .fuzzy import FNGS
+from .fuzzy_pid import FuzzyGainPID
 from .proposed import FNNController, NoFeedback
 from .robot import RobotModel
 
@@ -50,20 +52,22 @@ __all__ = ["FORMATS", "EXPORTABLE", "ExportError", "export_controller", "export_
            "controller_parameters"]
 
 FORMATS = ("numpy", "numba")
-EXPORTABLE = ("fnn", "ffnn_pid", "pid", "ffnn")  # registry names export_run accepts
+EXPORTABLE = ("fnn", "ffnn_pid", "pid", "fgs_pid", "ffnn")  # registry names export_run accepts
 FORMAT_VERSION = 1
 
 # flags[...] of the kernel (int64): what the step computes
 FF_KINDS = {"none": 0, "linear": 1, "tanh": 2}  # flags[0]; flags[1] all_joints, flags[2] output bias
-FB_KINDS = {"none": 0, "fngs": 1, "pid": 2}  # flags[3]
-MEMBERSHIPS = {"gaussian": 0, "bell": 1, "triangular": 2}  # flags[4]
+FB_KINDS = {"none": 0, "fngs": 1, "pid": 2, "fgs_pid": 3}  # flags[3]
+MEMBERSHIPS = {"gaussian": 0, "bell": 1, "triangular": 2}  # flags[4] of the FN-GS
+DEFUZZIFICATIONS = {"singleton": 0, "paper": 1}  # flags[4] of the fuzzy gain-scheduled PID
 COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u_fb, RNEA(q, q̇, u_fb)
 # flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
-                 "scales", "rule_gains", "pid_gains", "parents", "prismatic", "R0", "R1", "R2", "P0", "P1", "axis",
-                 "mass", "h", "Io", "armature", "gravity", "coordinate", "multiplier", "offset")
+                 "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
+                 "R0", "R1", "R2", "P0", "P1", "axis", "mass", "h", "Io", "armature", "gravity", "coordinate",
+                 "multiplier", "offset")
 BODY_COLUMNS = 34  # workspace per body (see _rnea)
-SCRATCH_COLUMNS = 8  # workspace per joint (see _step)
+SCRATCH_COLUMNS = 16  # workspace per joint (see _step)
 
 
 class ExportError(ValueError):
@@ -227,6 +231,42 @@ def _fngs(j, flags, centers, widths, scales, rule_gains, e_p, e_v, integral, scr
     return (kp * e_p + ki * integral) + kv * e_v
 
 
+def _fgs_pid(j, flags, fgs_ranges, fgs_scales, fgs_tables, e, ed, integral, scratch):
+    """K_p e + K_i ∫e + K_d ė with the gains of the fuzzy gain-scheduled PID (Zhao et al. 1993, fnn_torch.fuzzy_pid).
+
+    Triangles on 3 clip(x / x_M, ±1) centred at -3..3 (``scratch[j][0:14]``), product firing μ_ij = A_i B_j;
+    K' = Σ μ_ij [Big] (``flags[4] = 0``, singleton) or Σ μ_ij x_ij (1, the paper's log sets); α = Σ μ_ij α_ij;
+    K_p = K_p,min + (K_p,max - K_p,min) K_p', K_d likewise, K_i = K_p² / (α K_d). Tables: Big of K_p, of K_d, α.
+    """
+    row = scratch[j]
+    for inp in range(2):
+        x = (e if inp == 0 else ed) / fgs_scales[inp][j]
+        x = min(max(x, -1.0), 1.0)
+        total = 0.0
+        for i in range(7):
+            a = max(1.0 - abs(3.0 * x - (i - 3.0)), 0.0)
+            row[7 * inp + i] = a
+            total += a
+        for i in range(7):
+            row[7 * inp + i] = row[7 * inp + i] / total
+    kp_n = kd_n = alpha = 0.0
+    for i in range(7):
+        for k in range(7):
+            mu = row[i] * row[7 + k]
+            big_p, big_d = fgs_tables[0][i][k], fgs_tables[1][i][k]
+            if flags[4] == 1:  # x = 1 - e^(-4μ) (Big) or e^(-4μ) (Small)
+                big_p = big_p + (1.0 - 2.0 * big_p) * math.exp(-4.0 * mu)
+                big_d = big_d + (1.0 - 2.0 * big_d) * math.exp(-4.0 * mu)
+            kp_n += mu * big_p
+            kd_n += mu * big_d
+            alpha += mu * fgs_tables[2][i][k]
+    kp_min, kp_max, kd_min, kd_max = fgs_ranges[0][j], fgs_ranges[1][j], fgs_ranges[2][j], fgs_ranges[3][j]
+    kp = kp_min + (kp_max - kp_min) * kp_n
+    kd = kd_min + (kd_max - kd_min) * kd_n
+    ki = kp * kp / (alpha * kd)
+    return (kp * e + ki * integral) + kd * ed
+
+
 def _integrate(integral, e, dt, limit, u, output_limit, limited):
     """Anti-windup ∫e ← clamp(∫e + e dt, ±limit), frozen while u is saturated in the direction e pushes it."""
     if limited == 1 and ((u >= output_limit and e > 0) or (u <= -output_limit and e < 0)):
@@ -238,14 +278,15 @@ def _integrate(integral, e, dt, limit, u, output_limit, limited):
 
 
 def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1, b2, input_scale, output_scale,
-          centers, widths, scales, rule_gains, pid_gains, parents, prismatic, R0, R1, R2, P0, P1, axis, mass, h, Io,
-          armature, gravity, coordinate, multiplier, offset, body, scratch):
+          centers, widths, scales, rule_gains, pid_gains, fgs_ranges, fgs_scales, fgs_tables, parents, prismatic,
+          R0, R1, R2, P0, P1, axis, mass, h, Io, armature, gravity, coordinate, multiplier, offset, body, scratch):
     """One control step: writes u (n) and the new ∫e (n); returns -1, or the index 0-4 of the first input
     (q, q̇, q_ref, q̇_ref, q̈_ref) that is not finite (then nothing is written).
 
-    u = u_FF + C(u_fb), u_fb the FN-GS (``flags[3] = 1``) or PID (2) feedback on e = q_ref - q, ė = q̇_ref - q̇,
-    C = identity, M̂(q) · or RNEA(q, q̇, ·) by ``flags[5]``; the PID alone adds q_ref with ``flags[6]``.
-    ``scratch[j]``: 0-5 memberships, 6 u_fb (then C(u_fb)), 7 unused.
+    u = u_FF + C(u_fb), u_fb the FN-GS (``flags[3] = 1``), PID (2) or fuzzy gain-scheduled PID (3) feedback on
+    e = q_ref - q, ė = q̇_ref - q̇, C = identity, M̂(q) · or RNEA(q, q̇, ·) by ``flags[5]``; a PID alone adds
+    q_ref with ``flags[6]`` (servo mode).
+    ``scratch[j]``: 0-13 memberships, 15 u_fb (then C(u_fb)).
     """
     n = len(q)
     for k in range(n):
@@ -267,13 +308,15 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
             v = _fngs(j, flags, centers, widths, scales, rule_gains, e_p, e_v, integral[j], scratch)
         elif flags[3] == 2:
             v = (pid_gains[0][j] * e_p + pid_gains[1][j] * integral[j]) + pid_gains[2][j] * e_v
-            if flags[6] == 1:
-                v = v + q_ref[j]
+        elif flags[3] == 3:
+            v = _fgs_pid(j, flags, fgs_ranges, fgs_scales, fgs_tables, e_p, e_v, integral[j], scratch)
         else:
             v = 0.0
+        if flags[6] == 1:
+            v = v + q_ref[j]
         if limited == 1:
             v = min(max(v, -output_limit), output_limit)
-        scratch[j][6] = v
+        scratch[j][15] = v
         if flags[3] != 0:
             integral[j] = _integrate(integral[j], e_p, dt, limit, v, output_limit, limited)
     if flags[5] != 0:  # M̂(q) u_fb (at rest, no gravity) or RNEA(q, q̇, u_fb), through q_full = J q + o
@@ -282,25 +325,25 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
             c = coordinate[b]
             body[b][30] = multiplier[b] * q[c] + offset[b]
             body[b][31] = multiplier[b] * qd[c] if flags[5] == 2 else 0.0
-            body[b][32] = multiplier[b] * scratch[c][6]
+            body[b][32] = multiplier[b] * scratch[c][15]
         _rnea(nb, 1 if flags[5] == 2 else 0, parents, prismatic, R0, R1, R2, P0, P1, axis, mass, h, Io, armature,
               gravity, body)
         for j in range(n):
-            scratch[j][6] = 0.0
+            scratch[j][15] = 0.0
         for b in range(nb):  # τ = Jᵀ τ_full
             c = coordinate[b]
-            scratch[c][6] = scratch[c][6] + multiplier[b] * body[b][33]
+            scratch[c][15] = scratch[c][15] + multiplier[b] * body[b][33]
     hidden = len(w2[0]) if len(w2) > 0 else 0
     for j in range(n):
         if flags[0] != 0:
             u[j] = _ffnn(j, n, hidden, flags, w1, w2, b1, b2, input_scale, output_scale, q_ref, qd_ref,
-                         qdd_ref) + scratch[j][6]
+                         qdd_ref) + scratch[j][15]
         else:
-            u[j] = scratch[j][6]
+            u[j] = scratch[j][15]
     return -1
 
 
-KERNELS = ("_rnea", "_ffnn", "_log_membership", "_fngs", "_integrate", "_step")  # numba.njit'ed in this order
+KERNELS = ("_rnea", "_ffnn", "_log_membership", "_fngs", "_fgs_pid", "_integrate", "_step")  # njit'ed in this order
 _COMPILED = [False]
 
 
@@ -419,7 +462,8 @@ def _ffnn_arrays(ffnn: FFNN | None, n: int) -> tuple[dict, dict, list[int]]:
 def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
     """(arrays, options, flags 3, 4 and 7, scalars dt, integral limit, output limit) of the feedback part."""
     arrays = {"centers": np.zeros((n, 2, 3)), "widths": np.ones((n, 2, 3)), "scales": np.ones((n, 2)),
-              "rule_gains": np.zeros((n, 3, 9)), "pid_gains": np.zeros((3, n))}
+              "rule_gains": np.zeros((n, 3, 9)), "pid_gains": np.zeros((3, n)), "fgs_ranges": np.ones((4, n)),
+              "fgs_scales": np.ones((2, n)), "fgs_tables": np.zeros((3, 7, 7))}
     if isinstance(fb, NoFeedback):
         return arrays, {"feedback": "none"}, [FB_KINDS["none"], 0, 0], [fb.dt, math.inf, 0.0]
     limit = getattr(fb, "output_limit", None)
@@ -436,11 +480,20 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
     elif isinstance(fb, TunablePID):
         arrays["pid_gains"] = _np(fb.gains)
         options, kind = {"feedback": "pid"}, FB_KINDS["pid"]
+    elif isinstance(fb, FuzzyGainPID):
+        if fb.defuzzification not in DEFUZZIFICATIONS:
+            raise ExportError(f'defuzzification "{fb.defuzzification}" cannot be exported; exportable: '
+                              f'{", ".join(DEFUZZIFICATIONS)}')
+        arrays.update(fgs_ranges=_np(fb.ranges), fgs_scales=_np(fb.scales),
+                      fgs_tables=np.stack([_np(fb.kp_big), _np(fb.kd_big), _np(fb.alpha_rules)]))
+        options = {"feedback": "fgs_pid", "defuzzification": fb.defuzzification}
+        kind = FB_KINDS["fgs_pid"]
     else:
         raise ExportError(f"feedback part {type(fb).__name__} cannot be exported; exportable: FNGS, TunablePID, "
-                          "NoFeedback")
+                          "FuzzyGainPID, NoFeedback")
     options.update(integral_limit=fb.integral_limit, output_limit=limit)
-    return arrays, options, [kind, MEMBERSHIPS.get(options.get("membership"), 0), int(limit is not None)], scalars
+    mode_flag = MEMBERSHIPS[fb.membership] if kind == 1 else (DEFUZZIFICATIONS[fb.defuzzification] if kind == 3 else 0)
+    return arrays, options, [kind, mode_flag, int(limit is not None)], scalars
 
 
 def _tree_arrays(nominal: RobotModel) -> dict:
@@ -493,13 +546,15 @@ def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[d
             if controller.nominal.fingerprint() != nominal.fingerprint():
                 raise ExportError("the controller's decoupling model is not the nominal model given "
                                   f"({controller.nominal.fingerprint()} vs {nominal.fingerprint()})")
-        kind = "fnn" if isinstance(fb, FNGS) else ("ffnn_pid" if isinstance(fb, TunablePID) else "ffnn")
-    elif isinstance(controller, TunablePID):
-        ff, fb, kind = None, controller, "pid"
+        kinds = {FNGS: "fnn", TunablePID: "ffnn_pid", FuzzyGainPID: "ffnn_fgs_pid", NoFeedback: "ffnn"}
+        kind = kinds.get(type(fb), type(fb).__name__)
+    elif isinstance(controller, (TunablePID, FuzzyGainPID)):
+        ff, fb, kind = None, controller, "pid" if isinstance(controller, TunablePID) else "fgs_pid"
         position_ff = int(controller.feedforward == "position")
     else:
         raise ExportError(f"controller {type(controller).__name__} cannot be exported; exportable: FNNController "
-                          f"(FF-NN + FN-GS, FF-NN + PID, FF-NN alone) and TunablePID ({', '.join(EXPORTABLE)})")
+                          "(FF-NN + FN-GS, FF-NN + PID, FF-NN alone), TunablePID and FuzzyGainPID "
+                          f"({', '.join(EXPORTABLE)})")
     ff_arrays, ff_options, ff_flags = _ffnn_arrays(ff, n)
     fb_arrays, fb_options, fb_flags, scalars = _feedback_arrays(fb, n)
     if ff is not None and ff.dof != n:
@@ -537,7 +592,7 @@ def _runtime_source(manifest: dict) -> str:
                           for name in ("KERNEL_ARRAYS", "BODY_COLUMNS", "SCRATCH_COLUMNS", "ARGUMENTS", "KERNELS"))
     parts = [doc + "\nimport json\nimport math\nimport time\nfrom pathlib import Path\n\nimport numpy as np\n\n"
              + constants + "\n_COMPILED = [False]"]
-    for fn in (_rnea, _ffnn, _log_membership, _fngs, _integrate, _step, _compile_kernels, Controller):
+    for fn in (_rnea, _ffnn, _log_membership, _fngs, _fgs_pid, _integrate, _step, _compile_kernels, Controller):
         parts.append(inspect.getsource(fn).rstrip())
     parts.append(textwrap.dedent('''\
         def load(directory=None) -> Controller:
@@ -656,9 +711,7 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
     main_name = train_cfg["controller"]["name"]
     name = controller or main_name
     if name not in EXPORTABLE:
-        why = "is a fixed model-based law, not exported yet" if name in ("ctc", "mrgs") else "is not exported yet"
-        if name == "fgs_pid":
-            why = "(fuzzy gain-scheduled PID, Zhao et al.) is not exported yet"
+        why = "(a fixed law on the nominal model) is not exported yet" if name in ("ctc", "mrgs") else "is unknown"
         raise ExportError(f"controller {name!r} {why}; exportable: {', '.join(EXPORTABLE)}")
     out_dir = Path(out_dir) if out_dir else Path("outputs") / "export" / f"{run_dir.name}-{name}-{format}"
     _check_out_dir(out_dir, overwrite)

@@ -23,8 +23,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
 import fnn_torch
+from fnn_torch.actuators import ServoLoop
 from fnn_torch.checkpoint import save_checkpoint
-from fnn_torch.controllers import ComputedTorque, TunablePID
+from fnn_torch.controllers import ComputedTorque, TorqueToServo, TunablePID
 from fnn_torch.export import ExportError, export_controller, export_run, load_exported
 from fnn_torch.ffnn import FFNN
 from fnn_torch.fuzzy import FNGS
@@ -74,6 +75,14 @@ def pid(robot_name: str, mode: str, seed: int = 0, **kw):
     gains = (20.0, 40.0, 0.5) if mode == "servo" else (400.0, 400.0, 40.0)
     return perturbed(TunablePID(*gains, dof=n, dt=CONTROL_DT, feedforward="position" if mode == "servo" else "none",
                                 integral_limit=2e-3, **kw), seed)
+
+
+def fgs_pid(robot_name: str, mode: str, seed: int = 0, **kw):
+    n = robot(robot_name).dof
+    kp, kd = ((5.0, 30.0), (0.05, 0.5)) if mode == "servo" else ((100.0, 900.0), (10.0, 60.0))
+    return perturbed(FuzzyGainPID(kp, kd, error_scale=0.02, rate_scale=0.2, dof=n, dt=CONTROL_DT,
+                                  feedforward="position" if mode == "servo" else "none", integral_limit=2e-3, **kw),
+                     seed)
 
 
 def ffnn_pid(robot_name: str, mode: str, seed: int = 0):
@@ -165,6 +174,7 @@ CASES = {
     "torque_puma560_fnn": lambda: ("puma560", "torque", fnn("puma560", "torque")),
     "servo_two_link_pid": lambda: ("two_link", "servo", pid("two_link", "servo")),
     "torque_two_link_ffnn_pid": lambda: ("two_link", "torque", ffnn_pid("two_link", "torque")),
+    "servo_two_link_fgs_pid": lambda: ("two_link", "servo", fgs_pid("two_link", "servo")),
 }
 LOOPS = {}
 
@@ -176,11 +186,11 @@ def recorded(case: str):
     return LOOPS[case]
 
 
-SLOW = pytest.mark.slow  # the numba step of the PID cases: the same compiled code as the FN-GS cases, 3-5 s each
+SLOW = pytest.mark.slow  # numba but for the PUMA: the same compiled code (the flags pick the branch), 3-5 s each
 
 
-@pytest.mark.parametrize("case, fmt", [(c, f) if f == "numpy" or c.endswith("fnn") else pytest.param(c, f, marks=SLOW)
-                                       for c in CASES for f in ("numpy", "numba")])
+@pytest.mark.parametrize("case, fmt", [(c, f) if f == "numpy" or c == "torque_puma560_fnn" else
+                                       pytest.param(c, f, marks=SLOW) for c in CASES for f in ("numpy", "numba")])
 def test_exported_step_equals_torch_over_a_10s_closed_loop(case, fmt, exports):
     steps, traj = recorded(case)
     assert steps.shape[0] == 5001 and np.isfinite(steps).all()
@@ -217,6 +227,8 @@ VARIANTS = {  # every option that changes the math, as (robot, mode, controller)
     "torque_nominal_bias": lambda: ("puma560", "torque", fnn("puma560", "torque", nominal_bias=True)),
     "torque_no_decoupling": lambda: ("two_link", "torque", fnn("two_link", "torque", decoupling=False)),
     "pid_output_limit": lambda: ("two_link", "servo", pid("two_link", "servo", output_limit=0.3)),
+    "fgs_pid_paper_torque_limit": lambda: ("two_link", "torque", fgs_pid("two_link", "torque", output_limit=20.0,
+                                                                         defuzzification="paper")),
     "ffnn_alone": lambda: ("two_link", "servo", FNNController(perturbed(FFNN(2, seed=4, bias=True), 4),
                                                               NoFeedback(2, CONTROL_DT), mode="servo")),
 }
@@ -278,23 +290,24 @@ def test_decoupling_of_any_tree_equals_torch(arm, nominal_bias, tmp_path):
     assert random_replay(controller, ctrl, n) <= TOL
 
 
-def test_bad_inputs_are_refused(exports):
-    _, out = exports("servo_two_link_fnn", "numpy")
-    for fmt in ("numpy", "numba"):
-        ctrl = load_exported(exports("servo_two_link_fnn", fmt)[1])
-        good = [np.zeros(2)] * 5
-        ctrl.step(*good)
-        before = ctrl.integral
-        for k, name in enumerate(("q", "qd", "q_ref", "qd_ref", "qdd_ref")):
-            for bad, expect in ((np.zeros(3), r"shape \(2,\).*got shape \(3,\)"),
-                                (np.zeros((1, 2)), r"got shape \(1, 2\)"), (0.0, r"got shape \(\)"),
-                                (np.array([0.0, np.nan]), r"\[1\] is nan"), (np.array([np.inf, 0.0]), r"\[0\] is inf"),
-                                (np.array([0.0, -np.inf]), r"\[1\] is -inf")):
-                args = list(good)
-                args[k] = bad
-                with pytest.raises(ValueError, match=rf"^{name}\b.*{expect}"):
-                    ctrl.step(*args)
-        assert np.array_equal(ctrl.integral, before)  # a refused step leaves the state alone
+@pytest.mark.parametrize("case, fmt", [("servo_two_link_fnn", "numpy"), ("torque_puma560_fnn", "numba")])
+def test_bad_inputs_are_refused(case, fmt, exports):
+    ctrl = load_exported(exports(case, fmt)[1])
+    n = ctrl.dof
+    good = [np.full(n, 0.1)] * 5
+    ctrl.step(*good)
+    before = ctrl.integral
+    nan, inf = np.zeros(n), np.zeros(n)
+    nan[1], inf[0] = np.nan, np.inf
+    for k, name in enumerate(("q", "qd", "q_ref", "qd_ref", "qdd_ref")):
+        for bad, expect in ((np.zeros(n + 1), rf"shape \({n},\).*got shape \({n + 1},\)"),
+                            (np.zeros((1, n)), rf"got shape \(1, {n}\)"), (0.0, r"got shape \(\)"),
+                            (nan, r"\[1\] is nan"), (inf, r"\[0\] is inf"), (-inf, r"\[0\] is -inf")):
+            args = list(good)
+            args[k] = bad
+            with pytest.raises(ValueError, match=rf"^{name}\b.*{expect}"):
+                ctrl.step(*args)
+    assert np.array_equal(ctrl.integral, before)  # a refused step leaves the state alone
 
 
 def test_refused_exports(exports, tmp_path):
@@ -311,8 +324,9 @@ def test_refused_exports(exports, tmp_path):
         export_controller(controller, two, "torque", tmp_path / "b")
     with pytest.raises(ExportError, match="ComputedTorque cannot be exported; exportable"):
         export_controller(ComputedTorque(two, kp=100.0, dt=CONTROL_DT), two, "torque", tmp_path / "c")
-    with pytest.raises(ExportError, match="FuzzyGainPID cannot be exported"):
-        export_controller(FuzzyGainPID(dof=2, dt=CONTROL_DT), two, "servo", tmp_path / "d")
+    with pytest.raises(ExportError, match="TorqueToServo cannot be exported"):
+        wrapped = TorqueToServo(ComputedTorque(two, kp=100.0, dt=CONTROL_DT), ServoLoop(), two.actuators.motor_constant)
+        export_controller(wrapped, two, "servo", tmp_path / "d")
     with pytest.raises(ExportError, match="batched dynamic parameters"):
         batched = two.replace(mass=two.mass.expand(3, 2).clone())
         export_controller(pid("two_link", "servo"), batched, "servo", tmp_path / "e")
@@ -381,8 +395,8 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
     assert err <= TOL
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["controller"] == "fnn" and manifest["source"] == str(run.resolve())
-    with pytest.raises(ExportError, match="'fgs_pid' .* not exported yet; exportable: fnn, ffnn_pid, pid, ffnn"):
-        export_run(run, controller="fgs_pid", out_dir=tmp_path / "out2")
+    with pytest.raises(ExportError, match="'ctc' .* not exported yet; exportable: fnn, ffnn_pid, pid, fgs_pid, ffnn"):
+        export_run(run, controller="ctc", out_dir=tmp_path / "out2")
     with pytest.raises(ValueError, match="lacks the checkpoints of controller 'pid'"):
         export_run(run, controller="pid", out_dir=tmp_path / "out3")
     with pytest.raises(ExportError, match="has no .hydra/config.yaml"):

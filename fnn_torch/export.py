@@ -20,9 +20,10 @@ with or without bias; FN-GS with Gaussian, bell or triangular memberships, Table
 integral and output limits; torque mode with the decoupling ``τ = FFNN + M̂(q) u_FN`` or with the nominal
 bias ``τ = FFNN + RNEA(q, q̇, u_FN)``, servo mode ``u = u_FF + u_FN``), FF-NN + PID, the FF-NN alone, the
 tuned PID and the fuzzy gain-scheduled PID (singleton or paper defuzzification). Not exported: computed
-torque and model-referenced GS (``ctc``, ``mrgs``) and the ``TorqueToServo`` wrapper. The decoupling runs the RNEA (RBDA §5.3) on the nominal model's full tree: revolute and
-prismatic joints, fixed links already merged, locked joints already welded, mimic joints through
-``q_full = J q + o`` and ``τ = Jᵀ τ_full``, armature on the diagonal.
+torque and model-referenced GS (``ctc``, ``mrgs``) and the ``TorqueToServo`` wrapper. The decoupling runs
+the RNEA (RBDA §5.3) on the nominal model's full tree: revolute and prismatic joints, fixed links already
+merged, locked joints already welded, mimic joints through ``q_full = J q + o`` and ``τ = Jᵀ τ_full``,
+armature on the diagonal.
 """
 
 from __future__ import annotations

@@ -278,3 +278,20 @@ def test_train_py_data_end_to_end_and_refusals(tmp_path):
 def test_data_config_rule():
     with pytest.raises(ConfigError, match="config key data is ''"):
         _config("data=''")
+
+
+def test_plant_saturated_in_both_modes():
+    from fnn_torch.actuators import ServoLoop
+    from fnn_torch.plant import make_plant
+    from fnn_torch.robot import load_robot
+
+    robot = load_robot("one_link")  # torque limit 9.6 N m, K_tau 0.8 N m/V, V_c 12 V
+    torque = make_plant(robot, mode="torque")
+    u = torch.tensor([[9.0], [9.6], [-10.0]], dtype=torch.float64)
+    zero = torch.zeros_like(u)
+    assert torque.saturated(u, zero, zero)[:, 0].tolist() == [False, True, True]
+    servo = make_plant(robot, mode="servo", servo=ServoLoop(kp=10.0, ka=1.2, kv=2.5, voltage_limit=12.0))
+    # V = K_a (K_p (u - q) - K_v q̇): 0.99 rad -> 11.88 V, 1 rad -> 12 V; q̇ = -0.1 rad/s adds 0.3 V
+    u = torch.tensor([[0.99], [1.0], [0.99]], dtype=torch.float64)
+    qd = torch.tensor([[0.0], [0.0], [-0.1]], dtype=torch.float64)
+    assert servo.saturated(u, zero, qd)[:, 0].tolist() == [False, True, True]

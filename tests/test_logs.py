@@ -217,7 +217,7 @@ def test_ffnn_from_logs_matches_the_ffnn_from_the_model(tmp_path):
         scale = torch.stack([q, qd, qdd], -1).std(0)
         net = build_ffnn(section, exp.dof, input_scale=scale, output_scale=target.std(0), seed=0)
         fit_ffnn(net, (q, qd, qdd), target, 4000, lr=0.01, batch_size=256, seed=0)
-        return net.effective_coefficients()[0]
+        return net.effective_coefficients()[0].detach()
 
     from_logs = fitted(fit.q, fit.qd, fit.qdd, fit.u)
     from_model = fitted(*_model_samples(exp))
@@ -227,7 +227,6 @@ def test_ffnn_from_logs_matches_the_ffnn_from_the_model(tmp_path):
     # the model's own FF-NN is eq. 10 up to friction (Coulomb and Stribeck, linearised, add 2.4 % to k_v/k_p)
     assert torch.allclose(from_model, eq10, rtol=0.03), (from_model, eq10)
     rel = (from_logs - from_model).abs() / from_model.abs()
-    print("eq. 10", eq10.tolist(), "model", from_model.tolist(), "logs", from_logs.tolist(), "rel", rel.tolist())
     assert float(rel.max()) <= 0.02, (from_logs, from_model, rel)
     assert held_out is not None and held_out.t.shape[0] > 1000
 

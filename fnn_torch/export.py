@@ -428,11 +428,6 @@ class Controller:
         return np.array(self._u, dtype=np.float64)
 
 
-def load(directory) -> Controller:
-    """The controller exported to ``directory`` (manifest.json, params.npz)."""
-    return Controller(directory)
-
-
 # ---------------------------------------------------------------------------------------------
 # The exporter (torch side)
 # ---------------------------------------------------------------------------------------------
@@ -448,9 +443,8 @@ def _ffnn_arrays(ffnn: FFNN | None, n: int) -> tuple[dict, dict, list[int]]:
         return empty, {}, [FF_KINDS["none"], 0, 0]
     if not isinstance(ffnn, FFNN):
         raise ExportError(f"feed-forward part {type(ffnn).__name__} cannot be exported; it must be an FFNN")
-    if ffnn.activation not in FF_KINDS or ffnn.activation == "none":
-        kinds = ", ".join(k for k in FF_KINDS if k != "none")
-        raise ExportError(f'FF-NN activation "{ffnn.activation}" cannot be exported; exportable: {kinds}')
+    if ffnn.activation not in ("linear", "tanh"):
+        raise ExportError(f'FF-NN activation "{ffnn.activation}" cannot be exported; exportable: linear, tanh')
     hidden = ffnn.hidden
     arrays = {"w1": _np(ffnn.w1), "w2": _np(ffnn.w2),
               "b1": _np(ffnn.b1) if ffnn.activation != "linear" else np.zeros((n, hidden)),
@@ -525,9 +519,11 @@ def _tree_arrays(nominal: RobotModel) -> dict:
 def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[dict, dict]:
     """(kernel arrays, manifest description) of an exportable controller (module docstring).
 
-    ``controller``: an :class:`~fnn_torch.proposed.FNNController` (fnn, ffnn_pid, ffnn) or a
-    :class:`~fnn_torch.controllers.TunablePID` (pid); ``nominal``: the controller's nominal model;
-    ``mode``: the plant's, "torque" or "servo". Anything else is an :class:`ExportError`.
+    ``controller``: an :class:`~fnn_torch.proposed.FNNController` (fnn, ffnn_pid, ffnn), a
+    :class:`~fnn_torch.controllers.TunablePID` (pid) or a :class:`~fnn_torch.fuzzy_pid.FuzzyGainPID` (fgs_pid);
+    ``nominal``: the controller's nominal model (joint names, fingerprint; the decoupling's tree is the
+    controller's own ``nominal``, which must have the same fingerprint); ``mode``: the plant's, "torque" or
+    "servo". Anything else is an :class:`ExportError`. Parameters are stored in float64.
     """
     if mode not in FNNController.MODES:
         raise ExportError(f'unknown mode "{mode}"; choose one of {", ".join(FNNController.MODES)}')
@@ -537,13 +533,13 @@ def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[d
     if getattr(controller, "dof", None) != n:
         raise ExportError(f"controller has {getattr(controller, 'dof', None)} joints but the nominal model "
                           f"{nominal.name!r} has {n}")
-    position_ff, coupling = 0, "none"
+    position_ff, coupling, tree = 0, "none", nominal
     if isinstance(controller, FNNController):
         if controller.mode != mode:
             raise ExportError(f'controller is built for mode "{controller.mode}", but mode "{mode}" was given')
         ff, fb = controller.feedforward, controller.feedback
         if mode == "torque" and controller.nominal is not None:
-            coupling = "rnea" if controller.nominal_bias else "mass_matrix"
+            coupling, tree = ("rnea" if controller.nominal_bias else "mass_matrix"), controller.nominal
             if controller.nominal.fingerprint() != nominal.fingerprint():
                 raise ExportError("the controller's decoupling model is not the nominal model given "
                                   f"({controller.nominal.fingerprint()} vs {nominal.fingerprint()})")
@@ -562,7 +558,7 @@ def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[d
         raise ExportError(f"FF-NN has {ff.dof} joints but the nominal model has {n}")
     flags = ff_flags + [fb_flags[0], fb_flags[1], COUPLINGS[coupling], position_ff, fb_flags[2]]
     arrays = {"flags": np.array(flags, dtype=np.int64), "scalars": np.array(scalars, dtype=np.float64),
-              **ff_arrays, **fb_arrays, **_tree_arrays(nominal)}
+              **ff_arrays, **fb_arrays, **_tree_arrays(tree)}
     description = {"kind": kind, "coupling": coupling, "position_feedforward": bool(position_ff),
                    "ffnn": ff_options or None, **fb_options}
     return {k: arrays[k] for k in KERNEL_ARRAYS}, description

@@ -54,7 +54,8 @@ def perturbed(module, seed: int, scale: float = 0.3):
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in module.parameters():
-            p.add_(scale * p.abs().mean().clamp(min=0.1) * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+            size = p.abs() + 0.1 * p.abs().mean().clamp(min=0.1)  # relative, so that no gain collapses to its floor
+            p.add_(scale * size * torch.randn(p.shape, generator=gen, dtype=p.dtype))
     return module
 
 
@@ -79,8 +80,8 @@ def pid(robot_name: str, mode: str, seed: int = 0, **kw):
 
 def fgs_pid(robot_name: str, mode: str, seed: int = 0, **kw):
     n = robot(robot_name).dof
-    kp, kd = ((5.0, 30.0), (0.05, 0.5)) if mode == "servo" else ((100.0, 900.0), (10.0, 60.0))
-    return perturbed(FuzzyGainPID(kp, kd, error_scale=0.02, rate_scale=0.2, dof=n, dt=CONTROL_DT,
+    kp, kd = ((2.0, 3.0), (0.1, 0.2)) if mode == "servo" else ((200.0, 400.0), (20.0, 40.0))  # conf/controller
+    return perturbed(FuzzyGainPID(kp, kd, error_scale=0.05, rate_scale=0.5, dof=n, dt=CONTROL_DT,
                                   feedforward="position" if mode == "servo" else "none", integral_limit=2e-3, **kw),
                      seed)
 

@@ -26,17 +26,19 @@ from fnn_torch.schema import ConfigError
 
 
 def export(cfg: dict) -> Path:
+    """``controller=<name>`` selects conf/controller/<name>.yaml (a config group): only its name is used."""
+    name = (cfg.get("controller") or {}).get("name")
     if not cfg["run_dir"]:
         raise ConfigError("give run_dir=<train run dir>")
     if cfg["format"] not in FORMATS:
         raise ConfigError(f"config key format is {cfg['format']!r}; choose one of {', '.join(FORMATS)}")
-    if cfg["controller"] is not None and cfg["controller"] not in EXPORTABLE:
-        raise ConfigError(f"config key controller is {cfg['controller']!r}; choose one of {', '.join(EXPORTABLE)} "
-                          "(null: the run's main controller)")
+    if name is not None and name not in EXPORTABLE:
+        raise ConfigError(f"controller={name} cannot be exported; choose one of {', '.join(EXPORTABLE)} "
+                          "(or leave it out: the run's main controller)")
     if not isinstance(cfg["overwrite"], bool):
         raise ConfigError(f"config key overwrite is {cfg['overwrite']!r}; choose true or false")
     try:
-        return export_run(cfg["run_dir"], cfg["format"], cfg["controller"], cfg["out"], overwrite=cfg["overwrite"])
+        return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"])
     except ExportError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -409,7 +409,8 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "exported fnn (servo mode, 2 joints joint1, joint2, dt = 0.002 s" in proc.stdout
     assert (tmp_path / "cli" / "controller.py").is_file()
-    proc = subprocess.run(cmd + ["format=numba"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(cmd + ["controller=fnn", "format=numba"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
     assert proc.returncode == 1 and proc.stderr.strip().count("\n") == 0, proc.stderr
     assert "already exists; choose another out= or pass overwrite=true" in proc.stderr
 

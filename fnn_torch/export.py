@@ -349,15 +349,43 @@ _COMPILED = [False]
 
 
 def _compile_kernels():
-    """Replace the kernels of this module by their ``numba.njit`` versions (cached beside the file)."""
+    """Replace the kernels of this module by their ``numba.njit`` versions (cached beside the file).
+
+    numba's cache records the name of the module a kernel was compiled in and imports it again when it
+    loads the cache, so the kernels always count as module ``controller`` (see :func:`_as_controller`),
+    whatever name this file was imported under.
+    """
     if _COMPILED[0]:
         return
     import numba
 
     g = globals()
     for name in KERNELS:
+        g[name].__module__ = "controller"
         g[name] = numba.njit(cache=True)(g[name])
     _COMPILED[0] = True
+
+
+def _as_controller():
+    """Context: ``sys.modules["controller"]`` names this module's namespace (unless a module of that name is
+    already imported), for numba to find while it compiles the kernels or loads their cache."""
+    import contextlib
+    import sys
+    import types
+
+    @contextlib.contextmanager
+    def registered():
+        if "controller" in sys.modules:
+            yield
+            return
+        alias = types.ModuleType("controller")
+        vars(alias).update(globals())
+        sys.modules["controller"] = alias
+        try:
+            yield
+        finally:
+            sys.modules.pop("controller", None)
+    return registered()
 
 
 ARGUMENTS = ("q", "qd", "q_ref", "qd_ref", "qdd_ref")
@@ -390,7 +418,8 @@ class Controller:
             self._integral, self._u = np.zeros(self.dof), np.zeros(self.dof)
             t0 = time.perf_counter()  # the first call compiles (or loads the cache)
             z = np.zeros(self.dof)
-            _step(z, z, z, z, z, np.zeros(self.dof), np.zeros(self.dof), *self._args)
+            with _as_controller():
+                _step(z, z, z, z, z, np.zeros(self.dof), np.zeros(self.dof), *self._args)
             self.compile_s = time.perf_counter() - t0
         else:  # plain Python on lists: several times faster than element access to NumPy arrays
             self._args = tuple(arrays[name].tolist() for name in KERNEL_ARRAYS) + (body.tolist(), scratch.tolist())
@@ -589,7 +618,8 @@ def _runtime_source(manifest: dict) -> str:
                           for name in ("KERNEL_ARRAYS", "BODY_COLUMNS", "SCRATCH_COLUMNS", "ARGUMENTS", "KERNELS"))
     parts = [doc + "\nimport json\nimport math\nimport time\nfrom pathlib import Path\n\nimport numpy as np\n\n"
              + constants + "\n_COMPILED = [False]"]
-    for fn in (_rnea, _ffnn, _log_membership, _fngs, _fgs_pid, _integrate, _step, _compile_kernels, Controller):
+    for fn in (_rnea, _ffnn, _log_membership, _fngs, _fgs_pid, _integrate, _step, _compile_kernels, _as_controller,
+               Controller):
         parts.append(inspect.getsource(fn).rstrip())
     parts.append(textwrap.dedent('''\
         def load(directory=None) -> Controller:

@@ -6,7 +6,9 @@ Cases (issue 13's targets): the proposed controller in servo mode on two_link (u
 p99 <= 2 x p50. Weights are random (seeded); the inputs cycle through 1000 random (q, q̇, q_ref, q̇_ref,
 q̈_ref) samples so every branch of the fuzzy rules is visited. Each step is timed alone
 (``time.perf_counter_ns`` around one call, the clock's own cost subtracted) after a warm-up, so the
-percentiles are of single calls; the exported step includes its input checks and the copy of u.
+percentiles are of single calls; the exported step includes its input checks and the copy of u. The
+formats are measured in 5 interleaved rounds; p50 / p99 / max pool the rounds, and the median over rounds
+of each round's p99 is given beside (a burst of load from other processes inflates one round, not all).
 torch: ``controller(state, ref, meas)`` on (1, n) float64 tensors, ``torch.no_grad()``, one thread.
 numba: compile time at export and load time from its cache are reported beside the latencies.
 """
@@ -32,6 +34,7 @@ CONTROL_DT = harness.conf("trainer/default")["control_dt"]  # s
 FNGS_CONF = harness.conf("controller/fnn")["fngs"]
 TARGETS_US = {"servo two_link fnn": 20.0, "torque puma560 fnn (decoupled)": 50.0}
 SAMPLES = 1000  # distinct inputs, cycled
+ROUNDS = 5  # each format measured in 5 interleaved rounds
 
 
 def perturbed(module, seed: int):
@@ -92,42 +95,51 @@ def measure(args, save) -> dict:
         for name, controller, nominal, mode in cases():
             n = nominal.dof
             inputs = [tuple(0.1 * rng.standard_normal(n) for _ in range(5)) for _ in range(SAMPLES)]
+            tensors = [tuple(torch.from_numpy(x).unsqueeze(0) for x in xs) for xs in inputs]
             state = [controller.init_state((1,))]
 
             def torch_step(q, qd, q_ref, qd_ref, qdd_ref):
                 u, state[0], _ = controller(state[0], (q_ref, qd_ref, qdd_ref), (q, qd))
                 return u
 
-            tensors = [tuple(torch.from_numpy(x).unsqueeze(0) for x in xs) for xs in inputs]
-            with torch.no_grad():
-                t = latencies(torch_step, tensors, reps["torch"], warmup=200)
-            rows.append({"case": name, "format": "torch (module, B=1)", **stats(t)})
+            steps, extra = {"torch": (torch_step, tensors)}, {"torch": {}}
             for fmt in ("numpy", "numba"):
                 t0 = time.perf_counter()
                 out = export_controller(controller, nominal, mode, Path(tmp) / f"{mode}-{fmt}", fmt)
                 export_s = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 ctrl = load_exported(out)
-                load_s = time.perf_counter() - t0
-                t = latencies(ctrl.step, inputs, reps[fmt], warmup=2000)
-                extra = {"export_s": round(export_s, 3), "load_s": round(load_s, 3)}
+                extra[fmt] = {"export_s": round(export_s, 3), "load_s": round(time.perf_counter() - t0, 3),
+                              "target_us": TARGETS_US[name] if fmt == "numba" else None}
                 if fmt == "numba":
-                    extra["compile_s"] = json.loads((out / "manifest.json").read_text())["compile_s"]
-                rows.append({"case": name, "format": fmt, **stats(t), **extra,
-                             "target_us": TARGETS_US[name] if fmt == "numba" else None})
-                print(f"{name:32s} {fmt:22s} p50 {rows[-1]['p50_us']:8.2f} µs  p99 {rows[-1]['p99_us']:8.2f} µs",
+                    extra[fmt]["compile_s"] = json.loads((out / "manifest.json").read_text())["compile_s"]
+                steps[fmt] = (ctrl.step, inputs)
+            times = {fmt: [] for fmt in steps}
+            with torch.no_grad():
+                for _ in range(ROUNDS):  # the formats interleaved, so a burst of load hits them alike
+                    for fmt, (fn, xs) in steps.items():
+                        times[fmt].append(latencies(fn, xs, reps[fmt] // ROUNDS, warmup=200))
+            for fmt, rounds in times.items():
+                label = "torch (module, B=1)" if fmt == "torch" else fmt
+                per_round = [stats(t) for t in rounds]
+                rows.append({"case": name, "format": label, **stats(np.concatenate(rounds)),
+                             "p99_us_median_round": float(np.median([r["p99_us"] for r in per_round])),
+                             "p50_us_median_round": float(np.median([r["p50_us"] for r in per_round])),
+                             **extra[fmt]})
+                print(f"{name:32s} {label:22s} p50 {rows[-1]['p50_us']:8.2f} µs  p99 {rows[-1]['p99_us']:8.2f} µs",
                       flush=True)
     machine["loadavg_end"] = harness.load_check("end")
-    return {"machine": machine, "rows": rows}
+    return {"machine": machine, "rounds": ROUNDS, "rows": rows}
 
 
 def report(result: dict) -> str:
     f = harness.fmt
-    rows = [[r["case"], r["format"], f(r["p50_us"], ".1f"), f(r["p99_us"], ".1f"), f(r["max_us"], ".0f"),
-             f(r["p99_over_p50"], ".2f"), f(r.get("target_us"), ".0f"), f(r.get("compile_s"), ".2f"),
-             f(r.get("load_s"), ".2f"), r["calls"]] for r in result["rows"]]
-    return harness.markdown(["case", "format", "p50 µs", "p99 µs", "max µs", "p99/p50", "target µs", "compile s",
-                             "load s", "calls"], rows, left=2)
+    rows = [[r["case"], r["format"], f(r["p50_us"], ".1f"), f(r["p99_us"], ".1f"),
+             f(r.get("p99_us_median_round"), ".1f"), f(r["max_us"], ".0f"), f(r["p99_over_p50"], ".2f"),
+             f(r.get("target_us"), ".0f"), f(r.get("compile_s"), ".2f"), f(r.get("load_s"), ".2f"), r["calls"]]
+            for r in result["rows"]]
+    return harness.markdown(["case", "format", "p50 µs", "p99 µs", "p99 µs (median round)", "max µs", "p99/p50",
+                             "target µs", "compile s", "load s", "calls"], rows, left=2)
 
 
 if __name__ == "__main__":

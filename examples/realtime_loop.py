@@ -10,7 +10,10 @@ spin), so lateness does not accumulate. In the period the loop measures the plan
 exported ``step`` (the part a robot runs) and advances the package's torch plant by one period
 (the part the robot's physics does). Reported at the end: the period jitter (actual start-to-start
 period minus T: p50 / p99 / max), the controller step's and the whole cycle's compute time, the
-deadline misses (a cycle whose work overran its period), and the tracking RMSE.
+deadline misses (a cycle whose work overran its period), and the tracking RMSE. ``--spin-us 2000``
+busy-waits the whole period (no sleep: on a VM a sleeping core wakes slowly, and the step after it runs
+several times slower); ``--cpu`` pins the loop to one core, ``--fifo`` asks for SCHED_FIFO (then keep
+some sleep: Linux throttles a FIFO task that never sleeps, 50 ms in every second by default).
 
 Without ``--export`` the controller is built here: the proposed FF-NN + FN-GS for the servo two_link
 of the paper's Table 2 plant, its FF-NN fitted on the nominal servo's inverse dynamics (stage 1,
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import sys
 import tempfile
 import time
@@ -108,6 +112,9 @@ def main(argv=None) -> int:
     ap.add_argument("--omega", type=float, default=2.0, help="rad/s, its frequency")
     ap.add_argument("--spin-us", type=float, default=300.0, help="µs before each deadline to stop sleeping and spin")
     ap.add_argument("--substeps", type=int, default=2, help="plant integration steps per period (semi-implicit)")
+    ap.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux sched_setaffinity)")
+    ap.add_argument("--fifo", type=int, metavar="PRIORITY",
+                    help="run under SCHED_FIFO at this priority, 1-99 (Linux; root or CAP_SYS_NICE)")
     args = ap.parse_args(argv)
     if not (args.duration > 0 and args.rate > 0 and args.substeps >= 1):
         ap.error(f"--duration, --rate and --substeps must be positive, got {args.duration}, {args.rate}, "
@@ -136,8 +143,25 @@ def main(argv=None) -> int:
         plant = build_plant(conf("plant/paper_table2" if m["mode"] == "servo" else "plant/torque"), robot, {})
         print(f"{m['controller']} ({m['mode']} mode, {robot.name}: {', '.join(m['joint_names'])}), format "
               f"{m['format']}{f', loaded in {ctrl.compile_s:.2f} s' if m['format'] == 'numba' else ''}")
+        realtime_setup(args)
         run(ctrl, plant, args, period)
     return 0
+
+
+def realtime_setup(args) -> None:
+    """Optional CPU pinning and real-time scheduling; says what it did or why it could not."""
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, {args.cpu})
+            print(f"pinned to CPU {args.cpu}")
+        except (AttributeError, OSError, ValueError) as exc:
+            print(f"note: could not pin to CPU {args.cpu}: {exc}", file=sys.stderr)
+    if args.fifo is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))
+            print(f"SCHED_FIFO priority {args.fifo}")
+        except (AttributeError, OSError, ValueError) as exc:
+            print(f"note: could not switch to SCHED_FIFO {args.fifo}: {exc}", file=sys.stderr)
 
 
 def run(ctrl, plant, args, period: float) -> None:

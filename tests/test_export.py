@@ -353,6 +353,13 @@ def test_exported_module_needs_neither_torch_nor_fnn_torch(exports):
                           env={"PATH": "/usr/bin:/bin", "HOME": str(Path.home()), "PYTHONNOUSERSITE": "1"})
     assert proc.returncode == 0, proc.stderr
     compile_s, u = proc.stdout.split(maxsplit=1)
+    other = ("import importlib.util, numpy as np; "  # imported under another name: numba's cache still loads
+             f"spec = importlib.util.spec_from_file_location('robot_ctrl', {str(out / 'controller.py')!r}); "
+             "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m); c = m.load(); "
+             "print(c.compile_s, c.step(*[np.full(6, 0.1)] * 5).tolist())")
+    proc = subprocess.run([sys.executable, "-c", other], cwd=out, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert float(proc.stdout.split()[0]) < 2.0 and proc.stdout.split(maxsplit=1)[1].strip() == u.strip()
     assert float(compile_s) < 2.0  # loaded from the cache written at export, not recompiled
     assert len(json.loads(u)) == 6
     ruff = subprocess.run([sys.executable, "-m", "ruff", "check", "--config", str(ROOT / "pyproject.toml"),

@@ -28,6 +28,7 @@ armature on the diagonal.
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import json
 import math
@@ -357,8 +358,11 @@ def _compile_kernels():
     """
     if _COMPILED[0]:
         return
-    import numba
-
+    try:
+        import numba
+    except ImportError:
+        raise ImportError("this controller was exported with format numba, which needs numba "
+                          "(pip install numba); or export it again with format numpy") from None
     g = globals()
     for name in KERNELS:
         g[name].__module__ = "controller"
@@ -604,9 +608,11 @@ def _runtime_source(manifest: dict) -> str:
     """controller.py: a header, the runtime of this module (verbatim) and ``load``."""
     from . import __version__
 
+    needs = ("NumPy and numba (the step compiles with numba.njit, cached in __pycache__/)"
+             if manifest["format"] == "numba" else "NumPy only (the step runs as plain Python)")
     doc = (f'"""Exported {manifest["controller"]} controller ({manifest["mode"]} mode, {manifest["dof"]} joints, '
            f'format {manifest["format"]}), written by fnn_torch {__version__} export.\n\n'
-           "Needs NumPy only (and numba for format numba); no torch, no fnn_torch::\n\n"
+           f"Needs {needs}; no torch, no fnn_torch::\n\n"
            "    import controller                         # with this directory on sys.path\n"
            "    ctrl = controller.load()                  # params.npz and manifest.json beside this file\n"
            "    u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)   # once per control period dt (manifest.json)\n"
@@ -648,6 +654,8 @@ def export_controller(controller, nominal: RobotModel, mode: str, out_dir, forma
     """
     if format not in FORMATS:
         raise ExportError(f'unknown export format "{format}"; choose one of {", ".join(FORMATS)}')
+    if format == "numba" and importlib.util.find_spec("numba") is None:
+        raise ExportError("format numba needs numba (pip install 'fnn_torch[deploy]'); or use format numpy")
     out_dir = Path(out_dir)
     _check_out_dir(out_dir, overwrite)
     with torch.no_grad():
@@ -692,7 +700,6 @@ def load_exported(directory):
     numba's cache records the module name its kernels were compiled in. A module of that name
     already in ``sys.modules`` is put back afterwards.
     """
-    import importlib.util
     import sys
 
     directory = Path(directory)

@@ -422,14 +422,23 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
     assert "already exists; choose another out= or pass overwrite=true" in proc.stderr
 
 
-def test_realtime_loop_example_reports_its_stats(exports):
+def test_realtime_loop_example_reports_its_stats(exports, capsys):
+    """examples/realtime_loop.py for 0.5 s (in this process); no timing is asserted, only that it reports."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("realtime_loop", ROOT / "examples" / "realtime_loop.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
     _, out = exports("servo_two_link_fnn", "numpy")
-    proc = subprocess.run([sys.executable, "examples/realtime_loop.py", "--export", str(out), "--duration", "0.5"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    threads = torch.get_num_threads()
+    try:
+        assert example.main(["--export", str(out), "--duration", "0.5"]) == 0
+    finally:
+        torch.set_num_threads(threads)  # the example runs torch on one thread
+    text = capsys.readouterr().out
     for word in ("period jitter", "p50", "p99", "max", "deadline misses", "controller step"):
-        assert word in proc.stdout, proc.stdout
-    assert re.search(r"500 Hz for 0.5 s: 250 periods", proc.stdout), proc.stdout
-    assert re.search(r"deadline misses: \d+ of 250", proc.stdout), proc.stdout
-    rmse = re.search(r"tracking RMSE = (\S+) rad", proc.stdout)
-    assert rmse and math.isfinite(float(rmse.group(1))), proc.stdout
+        assert word in text, text
+    assert re.search(r"500 Hz for 0.5 s: 250 periods", text), text
+    assert re.search(r"deadline misses: \d+ of 250", text), text
+    rmse = re.search(r"tracking RMSE = (\S+) rad", text)
+    assert rmse and math.isfinite(float(rmse.group(1))), text

@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 DT, CONTROL_DT = 1e-3, 2e-3  # s, integration step and control period
 TOL = 1e-12  # |u_export - u_torch| / scale of u
+SLOW = pytest.mark.slow  # numba but for the PUMA: the same compiled code (the flags pick the branch), 3-5 s each
 ROBOTS = {}
 
 
@@ -187,9 +188,6 @@ def recorded(case: str):
     return LOOPS[case]
 
 
-SLOW = pytest.mark.slow  # numba but for the PUMA: the same compiled code (the flags pick the branch), 3-5 s each
-
-
 @pytest.mark.parametrize("case, fmt", [(c, f) if f == "numpy" or c == "torque_puma560_fnn" else
                                        pytest.param(c, f, marks=SLOW) for c in CASES for f in ("numpy", "numba")])
 def test_exported_step_equals_torch_over_a_10s_closed_loop(case, fmt, exports):
@@ -264,8 +262,10 @@ def random_replay(controller, ctrl, n: int, steps: int = 300, seed: int = 0) -> 
 
 
 @pytest.mark.parametrize("nominal_bias", [False, True], ids=["mass_matrix", "rnea"])
-@pytest.mark.parametrize("arm", ["mimic_prismatic", "tree_fixed_links", "locked_puma560"])
-def test_decoupling_of_any_tree_equals_torch(arm, nominal_bias, tmp_path):
+@pytest.mark.parametrize("arm, fmt", [("mimic_prismatic", "numpy"), ("tree_fixed_links", "numpy"),
+                                      ("locked_puma560", "numpy"),
+                                      pytest.param("mimic_prismatic", "numba", marks=SLOW)])
+def test_decoupling_of_any_tree_equals_torch(arm, fmt, nominal_bias, tmp_path):
     """M̂(q) u_FN and RNEA(q, q̇, u_FN) on mimic (q_full = J q + o, τ = Jᵀ τ_full) and prismatic joints with
     armature, a branching tree with merged fixed links, and a PUMA 560 with two joints locked."""
     import warnings
@@ -287,7 +287,7 @@ def test_decoupling_of_any_tree_equals_torch(arm, nominal_bias, tmp_path):
     fb = perturbed(FNGS(n, kp=30.0, ki=5.0, kv=3.0, dt=CONTROL_DT, integral_limit=0.05), 2)
     controller = FNNController(perturbed(FFNN(n, bias=True, seed=2), 2), fb, nominal=nominal, mode="torque",
                                nominal_bias=nominal_bias)
-    ctrl = load_exported(export_controller(controller, nominal, "torque", tmp_path / "x", "numpy"))
+    ctrl = load_exported(export_controller(controller, nominal, "torque", tmp_path / "x", fmt))
     assert random_replay(controller, ctrl, n) <= TOL
 
 

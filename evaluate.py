@@ -36,7 +36,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from fnn_torch import figures
 from fnn_torch import statistics as S
-from fnn_torch.checkpoint import CheckpointError, load_checkpoint, load_controller
+from fnn_torch.checkpoint import CheckpointError, load_checkpoint
 from fnn_torch.cli import run_cli, save_config_dir
 from fnn_torch.config import (
     ConfigError,
@@ -57,9 +57,8 @@ from fnn_torch.evaluation import (
     verdict,
 )
 from fnn_torch.metrics import METRIC_UNITS
-from fnn_torch.registry import compared_controllers, controller_spec
 from fnn_torch.rollout import simulate
-from fnn_torch.rundir import RunDir, config_diff, removed_if_left_empty
+from fnn_torch.rundir import RunDir, config_diff, load_controllers, read_run_dir, removed_if_left_empty
 
 CONF = Path(__file__).resolve().parent / "conf"
 REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "reversal_rmse", "lag", "effort",
@@ -85,14 +84,6 @@ class Run:
     scenarios: list  # (Scenario, grid or None), those that apply to this robot
     skipped: list[str]  # why the others were skipped (scenario=all)
     optimal: dict | None = None  # options of the optimal row (evaluation.OPTIMAL_OPTIONS), None: no row
-
-
-def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
-    """(checkpoint dir, training config) of a train run dir."""
-    config_file = run_dir / ".hydra" / "config.yaml"
-    if not config_file.is_file():
-        raise ConfigError(f"{key} {run_dir} has no .hydra/config.yaml; is it a train.py run dir?")
-    return run_dir / "checkpoints", OmegaConf.to_container(OmegaConf.load(config_file), resolve=True)
 
 
 def locate(cfg: dict) -> tuple[Path, dict]:
@@ -154,30 +145,6 @@ def run_status(ckpt_dir: Path, exp: Experiment) -> str | None:
         return "unfinished (no last.pt)"
     state = load_checkpoint(last, kind="last", robot=exp.nominal.fingerprint())["train_state"]
     return None if state["stage"] == "done" else f"unfinished (stage {state['stage']}, epoch {state.get('epoch', 0)})"
-
-
-def load_controllers(ckpt_dir: Path, exp: Experiment) -> dict:
-    """Every controller of the comparison, rebuilt from the run's checkpoints and config."""
-    config, fingerprint = exp.config, exp.nominal.fingerprint()
-    name = config["controller"]["name"]
-    spec = controller_spec(name)
-
-    def module(stem, kind):
-        path = ckpt_dir / f"{stem}.pt"
-        return load_controller(path, kind=kind, robot=fingerprint, dof=exp.dof) if path.is_file() else None
-
-    ffnn = module("ffnn", "ffnn") if spec.uses_ffnn else None
-    trained = module(spec.checkpoint, spec.kind) if spec.checkpoint else None
-    missing = [f"{s}.pt" for s, m in (("ffnn", ffnn if spec.uses_ffnn else 0), (spec.checkpoint, trained)) if m is None]
-    if missing:
-        raise CheckpointError(f"{ckpt_dir} lacks {' and '.join(missing)} of the {name} controller "
-                              "(did the run stop before saving it?)")
-    main, trainable = exp.build_controller(name, config["controller"], ffnn)
-    if trainable is not None:
-        trainable.load_state_dict(trained.state_dict())
-    pid = main if spec.is_pid_baseline else module("pid", "pid")
-    fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
-    return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)
 
 
 def scenario_configs(cfg: dict) -> list[dict]:

@@ -21,7 +21,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from fnn_torch.cli import run_cli
-from fnn_torch.export import EXPORTABLE, FORMATS, ExportError, export_run
+from fnn_torch.export import EXPORTABLE, FORMATS, export_run
 from fnn_torch.schema import ConfigError
 
 
@@ -37,10 +37,7 @@ def export(cfg: dict) -> Path:
                           "(or leave it out: the run's main controller)")
     if not isinstance(cfg["overwrite"], bool):
         raise ConfigError(f"config key overwrite is {cfg['overwrite']!r}; choose true or false")
-    try:
-        return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"])
-    except ExportError as exc:
-        raise ConfigError(str(exc)) from None
+    return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"])
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="export")

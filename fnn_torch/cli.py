@@ -16,15 +16,16 @@ from pathlib import Path
 import yaml
 
 from .checkpoint import CheckpointError
+from .export import ExportError
 from .logs import LogError
 from .rundir import RunDirError
 from .schema import ConfigError
 
 __all__ = ["USER_ERRORS", "run_cli", "one_line", "save_config_dir"]
 
-# LogError: a measured log (data=) that cannot be used;
+# LogError: a measured log (data=) that cannot be used; ExportError: a controller export.py cannot write;
 # FloatingPointError: a training or rollout that diverged (SimulationError is one); OSError: the disk.
-USER_ERRORS = (ConfigError, CheckpointError, RunDirError, LogError, FloatingPointError, OSError)
+USER_ERRORS = (ConfigError, CheckpointError, RunDirError, LogError, ExportError, FloatingPointError, OSError)
 
 
 def _is_composition_error(exc: BaseException) -> bool:

@@ -727,19 +727,14 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
 
     Default ``out_dir``: ``outputs/export/<run dir name>-<controller>-<format>``.
     """
-    from omegaconf import OmegaConf
-
-    from .checkpoint import CheckpointError, load_controller
+    from .checkpoint import CheckpointError
     from .config import build_experiment, validate
-    from .registry import compared_controllers, controller_spec
+    from .rundir import load_controllers, read_run_dir
 
     if format not in FORMATS:
         raise ExportError(f'unknown export format "{format}"; choose one of {", ".join(FORMATS)}')
     run_dir = Path(run_dir)
-    config_file = run_dir / ".hydra" / "config.yaml"
-    if not config_file.is_file():
-        raise ExportError(f"run_dir {run_dir} has no .hydra/config.yaml; is it a train.py run dir?")
-    train_cfg = OmegaConf.to_container(OmegaConf.load(config_file), resolve=True)
+    ckpt_dir, train_cfg = read_run_dir(run_dir)
     sections = ["robot", "plant", "controller", "baselines", "trainer"]
     train_cfg = validate(train_cfg, sections=sections)
     main_name = train_cfg["controller"]["name"]
@@ -750,23 +745,7 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
     out_dir = Path(out_dir) if out_dir else Path("outputs") / "export" / f"{run_dir.name}-{name}-{format}"
     _check_out_dir(out_dir, overwrite)
     exp = build_experiment({**{k: train_cfg[k] for k in sections}, "dtype": "float64", "device": "cpu"})
-    ckpt_dir, fingerprint = run_dir / "checkpoints", exp.nominal.fingerprint()
-    spec = controller_spec(main_name)
-
-    def module(stem, kind):
-        path = ckpt_dir / f"{stem}.pt"
-        return load_controller(path, kind=kind, robot=fingerprint, dof=exp.dof) if path.is_file() else None
-
-    ffnn = module("ffnn", "ffnn") if spec.uses_ffnn else None
-    main = None
-    trained = module(spec.checkpoint, spec.kind) if spec.checkpoint else None
-    if not (spec.uses_ffnn and ffnn is None) and not (spec.checkpoint and trained is None):
-        main, trainable = exp.build_controller(main_name, train_cfg["controller"], ffnn)
-        if trainable is not None:
-            trainable.load_state_dict(trained.state_dict())
-    pid = main if spec.is_pid_baseline else module("pid", "pid")
-    fgs_pid = main if main_name == "fgs_pid" else module("fgs_pid", "fgs_pid")
-    found = compared_controllers(train_cfg, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)
+    found = load_controllers(ckpt_dir, exp, require_main=False)
     if name not in found:
         raise CheckpointError(f"{ckpt_dir} lacks the checkpoints of controller {name!r} (did the run stop before "
                               f"saving them?); this run has {', '.join(k for k in found if k in EXPORTABLE)}")

@@ -20,10 +20,15 @@ import os
 import shutil
 from pathlib import Path
 
-from .checkpoint import load_checkpoint, load_controller, remove_orphans, save_checkpoint
+from omegaconf import OmegaConf
+
+from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
+from .registry import compared_controllers, controller_spec
+from .schema import ConfigError
 from .serialization import controller_to_dict
 
-__all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty"]
+__all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",
+           "load_controllers"]
 
 STAGES = ("ffnn", "main", "pid", "fgs_pid", "eval", "done")  # a run's stages in order; last.pt says which one it is in
 OUTPUTS = ("checkpoints", "tb", "eval.md", ".hydra")  # what a run writes (what overwrite=true removes)
@@ -158,3 +163,42 @@ def removed_if_left_empty(path: Path, top: Path | None = None):
                     path.rmdir()
                     path = path.parent
         raise
+
+
+# -- reading a finished (or stopped) run: evaluate.py and export.py ---------------------------------
+def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
+    """(checkpoint dir, training config as plain data) of a train run dir."""
+    config_file = Path(run_dir) / ".hydra" / "config.yaml"
+    if not config_file.is_file():
+        raise ConfigError(f"{key} {run_dir} has no .hydra/config.yaml; is it a train.py run dir?")
+    return Path(run_dir) / "checkpoints", OmegaConf.to_container(OmegaConf.load(config_file), resolve=True)
+
+
+def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
+    """Every controller of the comparison, rebuilt from a run's checkpoints and its ``exp`` (config.Experiment).
+
+    With ``require_main`` a run whose main controller (or its FF-NN) was never saved is an error;
+    without, that controller is left out and the baselines the run did save are returned.
+    """
+    config, fingerprint = exp.config, exp.nominal.fingerprint()
+    name = config["controller"]["name"]
+    spec = controller_spec(name)
+
+    def module(stem, kind):
+        path = Path(ckpt_dir) / f"{stem}.pt"
+        return load_controller(path, kind=kind, robot=fingerprint, dof=exp.dof) if path.is_file() else None
+
+    ffnn = module("ffnn", "ffnn") if spec.uses_ffnn else None
+    trained = module(spec.checkpoint, spec.kind) if spec.checkpoint else None
+    missing = [f"{s}.pt" for s, m in (("ffnn", ffnn if spec.uses_ffnn else 0), (spec.checkpoint, trained)) if m is None]
+    main = None
+    if missing and require_main:
+        raise CheckpointError(f"{ckpt_dir} lacks {' and '.join(missing)} of the {name} controller "
+                              "(did the run stop before saving it?)")
+    if not missing:
+        main, trainable = exp.build_controller(name, config["controller"], ffnn)
+        if trainable is not None:
+            trainable.load_state_dict(trained.state_dict())
+    pid = main if spec.is_pid_baseline else module("pid", "pid")
+    fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
+    return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)

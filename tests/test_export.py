@@ -25,6 +25,7 @@ from omegaconf import OmegaConf, open_dict
 import fnn_torch
 from fnn_torch.actuators import ServoLoop
 from fnn_torch.checkpoint import save_checkpoint
+from fnn_torch.config import ConfigError
 from fnn_torch.controllers import ComputedTorque, TorqueToServo, TunablePID
 from fnn_torch.export import ExportError, export_controller, export_run, load_exported
 from fnn_torch.ffnn import FFNN
@@ -407,7 +408,7 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
         export_run(run, controller="ctc", out_dir=tmp_path / "out2")
     with pytest.raises(ValueError, match="lacks the checkpoints of controller 'pid'"):
         export_run(run, controller="pid", out_dir=tmp_path / "out3")
-    with pytest.raises(ExportError, match="has no .hydra/config.yaml"):
+    with pytest.raises(ConfigError, match="has no .hydra/config.yaml"):  # read as evaluate.py reads a run dir
         export_run(tmp_path, out_dir=tmp_path / "out4")
 
     # the script: exports, then refuses to overwrite (one line, exit 1)

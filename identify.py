@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fnn_torch import identification as ident
 from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import _locked_joints, build_plant, robot_dir_name, validate
+from fnn_torch.config import build_plant, locked_joints, robot_dir_name, validate
 from fnn_torch.logs import LogSettings, load_logs
 from fnn_torch.robot import load_robot
 from fnn_torch.rundir import RunDirError, removed_if_left_empty
@@ -138,7 +138,7 @@ def run(cfg: dict, run_dir: Path, overrides: list[str] | None = None, hydra_yaml
 
     # -- build: the prior (URDF + YAML), the known actuator and friction law, the logs
     robot = _trial(f"robot {cfg['robot']['name']!r}", lambda: load_robot(cfg["robot"]["name"]))
-    locked = _locked_joints(cfg["robot"], robot)
+    locked = locked_joints(cfg["robot"], robot)
     prior = robot.lock_joints(locked) if locked else robot
     if prior.mimic is not None:
         raise ConfigError(f"robot {prior.name!r} has mimic joints; identify.py supports robots without them")

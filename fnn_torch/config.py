@@ -43,7 +43,7 @@ from .schema import (
 from .training import LOSSES, LR_SCHEDULES
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
-           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate"]
+           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -354,7 +354,7 @@ class Experiment:
         return CONTROLLERS[name].build(section, self.nominal, self.plant, self.control_dt, ffnn)
 
 
-def _locked_joints(section: dict, robot: RobotModel) -> dict[str, float]:
+def locked_joints(section: dict, robot: RobotModel) -> dict[str, float]:
     names = list(robot.joint_names)
     for key in ("locked", "active"):
         unknown = [j for j in (section[key] or []) if j not in names]
@@ -406,7 +406,7 @@ def build_experiment(config: dict) -> Experiment:
     dtype, device = dtype_of(config["dtype"]), torch.device(config["device"])
     robot = _trial(f"robot {config['robot']['name']!r}",
                    lambda: load_robot(config["robot"]["name"], dtype=dtype, device=device))
-    locked = _locked_joints(config["robot"], robot)
+    locked = locked_joints(config["robot"], robot)
     plant = _trial("config section plant", lambda: build_plant(config["plant"], robot, locked))
     nominal = robot.lock_joints(locked) if locked else robot
     control_dt = config["trainer"]["control_dt"] if "trainer" in config else None

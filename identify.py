@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from fnn_torch import identification as ident
 from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import build_plant, locked_joints, robot_dir_name, validate
+from fnn_torch.config import build_plant, locked_joints, robot_dir_name, trial, validate
 from fnn_torch.logs import LogSettings, load_logs
 from fnn_torch.robot import load_robot
 from fnn_torch.rundir import RunDirError, removed_if_left_empty
@@ -63,15 +63,6 @@ def check(cfg: dict) -> dict:
         raise ConfigError(f"config key plant.payload is {cfg['plant']['payload']}; allowed: 0 (what the arm carried "
                           "while logging is part of the arm that is identified)")
     return cfg
-
-
-def _trial(what: str, fn):
-    try:
-        return fn()
-    except ConfigError:
-        raise
-    except (ValueError, FileNotFoundError) as exc:
-        raise ConfigError(f"{what}: {exc}") from None
 
 
 def _table(res: ident.Identification, truth_pi: torch.Tensor | None, which: torch.Tensor) -> list[str]:
@@ -137,27 +128,27 @@ def run(cfg: dict, run_dir: Path, overrides: list[str] | None = None, hydra_yaml
                           "overwrites one: choose another hydra.run.dir")
 
     # -- build: the prior (URDF + YAML), the known actuator and friction law, the logs
-    robot = _trial(f"robot {cfg['robot']['name']!r}", lambda: load_robot(cfg["robot"]["name"]))
+    robot = trial(f"robot {cfg['robot']['name']!r}", lambda: load_robot(cfg["robot"]["name"]))
     locked = locked_joints(cfg["robot"], robot)
     prior = robot.lock_joints(locked) if locked else robot
     if prior.mimic is not None:
         raise ConfigError(f"robot {prior.name!r} has mimic joints; identify.py supports robots without them")
-    plant = _trial("config section plant", lambda: build_plant(cfg["plant"], prior, {}))
+    plant = trial("config section plant", lambda: build_plant(cfg["plant"], prior, {}))
     truth = None
     if cfg["truth"] is not None:
-        truth = _trial(f"config key truth {cfg['truth']!r}", lambda: load_robot(cfg["truth"]))
+        truth = trial(f"config key truth {cfg['truth']!r}", lambda: load_robot(cfg["truth"]))
         truth = truth.lock_joints(locked) if locked else truth
         if truth.joint_names != prior.joint_names:
             raise ConfigError(f"config key truth: joints {list(truth.joint_names)} differ from the robot's "
                               f"{list(prior.joint_names)}")
-    runs = _trial(f"config key data {cfg['data']!r}", lambda: load_logs(cfg["data"], joints=prior.joint_names))
+    runs = trial(f"config key data {cfg['data']!r}", lambda: load_logs(cfg["data"], joints=prior.joint_names))
     lg = cfg["logs"]
-    fit, val = _trial("config section logs", lambda: ident.torque_samples(
+    fit, val = trial("config section logs", lambda: ident.torque_samples(
         runs, plant, lg["window"], lg["order"], lg["velocity"], lg["held_out"], lg["exclude_saturated"],
         lg["input_delay"]))
 
     # -- identify: least squares with the URDF prior, then the physical refinement
-    res = _trial("identification", lambda: ident.identify(prior, plant, fit, val, cfg["identify"], lg["window"],
+    res = trial("identification", lambda: ident.identify(prior, plant, fit, val, cfg["identify"], lg["window"],
                                                           lg["order"], truth=truth))
     truth_pi = None if truth is None else ident.standard_parameters(truth, plant.friction)
 

@@ -43,7 +43,7 @@ from .schema import (
 from .training import LOSSES, LR_SCHEDULES
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
-           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints"]
+           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints", "trial"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -387,7 +387,7 @@ def build_scenario(section: dict) -> Scenario:
     return Scenario(**{k: v for k, v in section.items() if k != "grid"})
 
 
-def _trial(what: str, fn):
+def trial(what: str, fn):
     """Run ``fn`` now, so a bad value fails here in one line instead of after minutes of training."""
     try:
         return fn()
@@ -404,31 +404,31 @@ def build_experiment(config: dict) -> Experiment:
     that a bad parameter fails before any file is written.
     """
     dtype, device = dtype_of(config["dtype"]), torch.device(config["device"])
-    robot = _trial(f"robot {config['robot']['name']!r}",
+    robot = trial(f"robot {config['robot']['name']!r}",
                    lambda: load_robot(config["robot"]["name"], dtype=dtype, device=device))
     locked = locked_joints(config["robot"], robot)
-    plant = _trial("config section plant", lambda: build_plant(config["plant"], robot, locked))
+    plant = trial("config section plant", lambda: build_plant(config["plant"], robot, locked))
     nominal = robot.lock_joints(locked) if locked else robot
     control_dt = config["trainer"]["control_dt"] if "trainer" in config else None
     exp = Experiment(config, dtype, device, robot, locked, plant, nominal, control_dt)
     for name in BASELINES:
-        _trial(f"config section baselines.{name}", lambda: exp.build_controller(name, config["baselines"][name]))
+        trial(f"config section baselines.{name}", lambda: exp.build_controller(name, config["baselines"][name]))
     if "task" in config:
         task = config["task"]
         for key, horizon, batch in (("reference", task["horizon"], task["batch"]), ("ffnn_reference", 1.0, 1)):
-            ref = _trial(f"config key task.{key}", lambda: reference(task[key], horizon, control_dt, exp, batch=batch,
+            ref = trial(f"config key task.{key}", lambda: reference(task[key], horizon, control_dt, exp, batch=batch,
                                                                       seed=config.get("seed"), home=task["home"]))
             try:
                 check_limits(ref, exp.nominal, f"config key task.{key} (task.home: {task['home']})")
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
-        _trial("config section task.randomization", lambda: build_randomization(task["randomization"]))
+        trial("config section task.randomization", lambda: build_randomization(task["randomization"]))
     if "scenario" in config:
-        scenario = _trial("config section scenario", lambda: build_scenario(config["scenario"]))
+        scenario = trial("config section scenario", lambda: build_scenario(config["scenario"]))
         if not scenario_applies(scenario.robot, robot.name):
             raise ConfigError(f"scenario {scenario.name} is defined for robot {scenario.robot}, not {robot.name!r}; "
                               "choose a scenario for any arm (e.g. scenario=arm_sine) or override scenario.robot=null")
-        _trial(f"config key scenario.reference ({scenario.name})",
+        trial(f"config key scenario.reference ({scenario.name})",
                lambda: scenario_reference(scenario, exp.dof, control_dt, dtype, device, robot=exp.nominal))
     return exp
 

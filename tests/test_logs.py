@@ -261,17 +261,29 @@ def test_train_py_data_end_to_end_and_refusals(tmp_path):
     assert metrics["data"] == str(tmp_path / "logs") and metrics["samples"] > 1000
     assert len(metrics["held_out_rmse"]) == 1 and 0 < metrics["held_out_rmse"][0] < 0.1  # rad, u is a position
 
-    bad = tmp_path / "bad.csv"
+    bad = tmp_path / "bad.csv"  # the command line: one error line, no run dir left behind
     bad.write_text("t,q_joint1,u_joint1\n0,0,0\n0.002,nan,0\n")
-    for args, message in (((f"data={bad}",), f"error: log {bad}, row 3: column q_joint1 is nan"),
-                          ((f"data={bad}", "controller=pid"), "config key data is"),
-                          ((f"data={bad}", "logs.order=90"), "config key logs.order is 90"),
-                          ((f"data={bad}", "logs.window=4"), "config key logs.window is 4")):
-        out = _train("robot=one_link", "scenario=experiment_sine", "trainer=smoke", *args,
-                     f"hydra.run.dir={tmp_path / 'refused'}")
-        assert out.returncode != 0
-        assert out.stderr.strip().splitlines() == [out.stderr.strip()] and message in out.stderr, out.stderr
-        assert not (tmp_path / "refused").exists()
+    out = _train("robot=one_link", "scenario=experiment_sine", "trainer=smoke", f"data={bad}",
+                 f"hydra.run.dir={tmp_path / 'refused'}")
+    expected = f"error: log {bad}, row 3: column q_joint1 is nan; every value must be finite"
+    assert out.returncode != 0 and out.stderr.strip() == expected, out.stderr
+    assert not (tmp_path / "refused").exists()
+
+
+def test_data_refusals_before_any_work(tmp_path):
+    import train
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,q_joint1,u_joint1\n0,0,0\n0.002,0,0\n")
+    config = _config("robot=one_link", "scenario=experiment_sine", "trainer=smoke", f"data={bad}", "controller=pid")
+    with pytest.raises(ConfigError, match="config key data is .*controller pid has no FF-NN to fit"):
+        train.train(config, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    for override, message in (("logs.order=90", r"config key logs.order is 90; allowed: an integer in \[2, "),
+                              ("logs.window=4", "config key logs.window is 4; allowed: an odd number"),
+                              ("logs.held_out=1.0", "config key logs.held_out is 1.0")):
+        with pytest.raises(ConfigError, match=message):
+            _config(f"data={bad}", override)
 
 
 def test_data_config_rule():

@@ -87,6 +87,26 @@ def _error(res, truth_pi, k) -> str:
     return f"{(got - true) / float(res.scale[k]):+.2%} of scale"
 
 
+def _base_table(res: ident.Identification, truth_pi: torch.Tensor | None) -> list[str]:
+    """The base parameters (the combinations the data determine), claimed or not."""
+    b = res.base
+    head = "| base parameter | prior | identified |" + (" true | error |" if truth_pi is not None else "") \
+        + " data-only σ | claimed |"
+    rows = [head, "|" + "---|" * (head.count("|") - 1)]
+    values = {"prior": b.T @ res.prior, "identified": b.T @ res.identified}
+    if truth_pi is not None:
+        values["true"] = b.T @ truth_pi
+    for k, name in enumerate(b.names):
+        cells = [name, f"{float(values['prior'][k]):.6g}", f"{float(values['identified'][k]):.6g}"]
+        if truth_pi is not None:
+            true, got = float(values["true"][k]), float(values["identified"][k])
+            cells += [f"{true:.6g}", f"{(got - true) / abs(true):+.2%}" if abs(true) > 1e-12 else "—"]
+        rel = float(b.rel_std[k])
+        cells += [f"{rel:.1%}" if math.isfinite(rel) and rel < 10 else "—", "yes" if bool(b.identifiable[k]) else "no"]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
 def report(res: ident.Identification, cfg: dict, truth_pi, files: list[str], seconds: float) -> str:
     rm = res.rmse
     lines = [f"# Identification of {cfg['robot']['name']} from {cfg['data']}", "",
@@ -112,6 +132,11 @@ def report(res: ident.Identification, cfg: dict, truth_pi, files: list[str], sec
               "Their values keep the identified combinations exact (e.g. a link's mass and the inertia about its "
               "joint are seen only together with the next links'); do not read them as measured.", "",
               *_table(res, truth_pi, ~res.identifiable), "",
+              f"## Base parameters ({int(res.base.identifiable.sum())} of {len(res.base.names)} claimed: the "
+              "combinations of the parameters above that the data determine)", "",
+              "A single inertial parameter is often seen only in such a combination: on a serial arm a link's mass "
+              "enters through the previous links' inertias and first moments.", "",
+              *_base_table(res, truth_pi), "",
               "Regressor singular values (weighted, scaled): "
               + ", ".join(f"{float(s):.3g}" for s in res.singular_values) + "."
               + f" Least-squares solution physical as it was: {'yes' if res.physical_ls else 'no (refined)'}."]
@@ -168,7 +193,14 @@ def run(cfg: dict, run_dir: Path, overrides: list[str] | None = None, hydra_yaml
                            "rel_std": float(res.rel_std[k]) if math.isfinite(res.rel_std[k]) else None,
                            "identifiable": bool(res.identifiable[k]),
                            **({"true": float(truth_pi[k])} if truth_pi is not None else {})}
-                          for k, name in enumerate(res.names)]}
+                          for k, name in enumerate(res.names)],
+           "base_parameters": [{"name": name, "coefficients": {res.names[i]: float(c) for i, c in
+                                                               enumerate(res.base.T[k].tolist()) if c != 0},
+                                "prior": float(res.base.T[k] @ res.prior),
+                                "identified": float(res.base.T[k] @ res.identified),
+                                "rel_std": float(res.base.rel_std[k]), "identifiable": bool(res.base.identifiable[k]),
+                                **({"true": float(res.base.T[k] @ truth_pi)} if truth_pi is not None else {})}
+                               for k, name in enumerate(res.base.names)]}
     (run_dir / "identification.json").write_text(json.dumps(out, indent=1) + "\n")
     text = report(res, cfg, truth_pi, out["data"], seconds)
     (run_dir / "report.md").write_text(text)

@@ -48,6 +48,15 @@ The held-out fit RMSE (N m, per joint) is the inverse-dynamics residual on the l
 ``logs.held_out`` fraction of each run, computed with the identified ``RobotModel`` through the
 RNEA (:func:`model_torque`), not through Y.
 
+Base parameters: single standard parameters are often seen only in combination (on a serial arm a
+link's mass enters through the previous links' inertias and first moments). The combinations the
+data determine are found by a pivoted Gram-Schmidt pass over the columns of A, body by body from the
+base, inertias before first moments before the mass, then armature and friction: a column that is a
+combination of the kept ones, ``a_d = Σ_b k_bd a_b``, is grouped into them, and the base parameter of
+a kept column b is ``β_b = π_b + Σ_d (s_b k_bd / s_d) π_d`` (Gautier 1990; Khalil & Dombre §12.3).
+With the axis-aligned planar two_link this gives ``i_o,1 + m_2 l_1² + a_1`` and ``h_y,1 + m_2 l_1``.
+Their data-only σ comes from the same covariance, and the same ``tolerance`` decides which are claimed.
+
 Known limit: the Stribeck static friction F_s acts only within a few v_s of a velocity reversal,
 where the differentiator's window smooths the motion; its estimate comes out low (≈ 5-15 % in
 the tests' servo case) and is reported, not claimed, unless its σ says so.
@@ -367,6 +376,16 @@ def _scales(robot: RobotModel, prior: torch.Tensor, friction: tuple[str, ...], f
 # The fit
 # ---------------------------------------------------------------------------------------------
 @dataclass
+class BaseParameters:
+    """The combinations of π the data determine: ``β = T π`` (module docstring, "Base parameters")."""
+
+    names: list[str]  # "joint1.ixx + 0.0625 joint2.m + …"
+    T: torch.Tensor  # (B, P)
+    rel_std: torch.Tensor  # (B,) data-only σ / |β of the prior| (its scale where that is 0)
+    identifiable: torch.Tensor  # (B,) bool
+
+
+@dataclass
 class Identification:
     """What :func:`identify` found; π vectors in :func:`parameter_names` order."""
 
@@ -384,6 +403,7 @@ class Identification:
     samples: dict = field(default_factory=dict)  # {"train": N, "held_out": N}
     physical_ls: bool = False  # the least-squares solution was physical already
     kernel: torch.Tensor | None = None  # the parallel filter K (acceleration_kernel) the residuals use
+    base: BaseParameters | None = None  # the identifiable combinations
 
 
 def _residual_weights(Y, tau, mask, pi) -> torch.Tensor:
@@ -402,8 +422,10 @@ def _lstsq(Y, tau, mask, sigma, prior, scale, prior_std) -> torch.Tensor:
     return x * scale
 
 
-def _relative_std(A: torch.Tensor, r: torch.Tensor, n: int, lags: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(relative standard deviation of each scaled parameter from the data alone, singular values of A).
+def _relative_std(A: torch.Tensor, r: torch.Tensor, n: int,
+                  lags: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(relative standard deviation of each scaled parameter from the data alone, singular values of A,
+    the data-only covariance of the scaled parameters).
 
     A = U Σ Vᵀ; directions with Σ_i ≤ 1e-10 Σ_0 carry no information, and a parameter with any weight
     on them (Σ_{i∉D} V_ki² > 1e-8) is unidentifiable (inf). In the informative directions the estimate
@@ -422,7 +444,50 @@ def _relative_std(A: torch.Tensor, r: torch.Tensor, n: int, lags: int) -> tuple[
         cov = cov + (1 - lag / (lags + 1)) * (c + c.T)
     rel = cov.diagonal().clamp(min=0).sqrt()
     null = (Vh[~D] ** 2).sum(0) > 1e-8
-    return torch.where(null, torch.inf, rel), S
+    return torch.where(null, torch.inf, rel), S, cov
+
+
+def _base_order(names: list[str]) -> list[int]:
+    """Column order of the base-parameter pass: bodies from the base, inertias, first moments, mass; then the rest."""
+    rank = {p: k for k, p in enumerate(("ixx", "ixy", "ixz", "iyy", "iyz", "izz", "hx", "hy", "hz", "m"))}
+    inertial = [k for k, name in enumerate(names) if name.rsplit(".", 1)[1] in rank]  # π's first 10 per body
+    inertial.sort(key=lambda k: (k // len(INERTIAL), rank[names[k].rsplit(".", 1)[1]]))
+    return inertial + [k for k in range(len(names)) if k not in set(inertial)]
+
+
+def base_combinations(A: torch.Tensor, names: list[str], tol: float = 1e-7) -> tuple[list[int], torch.Tensor]:
+    """(kept columns, K (kept, P)): every column of A (scaled) as a combination of the kept ones, ``A = A_kept K``.
+
+    A pivoted Gram-Schmidt pass in :func:`_base_order`: a column whose residual after projection on
+    the kept ones is below ``tol`` of its norm (or whose norm is below ``tol`` of the largest) is
+    dependent. K's row b then gives base parameter b in scaled coordinates, ``x_b + Σ_d K_bd x_d``.
+    """
+    norms = A.norm(dim=0)
+    floor = tol * float(norms.max())
+    kept, basis = [], []
+    for k in _base_order(names):
+        v = A[:, k].clone()
+        for q in basis:  # twice, for orthogonality in floating point
+            v = v - q * (q @ v)
+        for q in basis:
+            v = v - q * (q @ v)
+        if float(norms[k]) > floor and float(v.norm()) > tol * float(norms[k]):
+            kept.append(k)
+            basis.append(v / v.norm())
+    K = torch.linalg.lstsq(A[:, kept], A, driver="gelsd").solution  # (kept, P)
+    K = torch.where(K.abs() < 1e-9, torch.zeros_like(K), K)
+    K[range(len(kept)), kept] = 1.0
+    return kept, K
+
+
+def base_name(kept: int, row: torch.Tensor, names: list[str], scale: torch.Tensor) -> str:
+    """``joint1.ixx + 0.0625 joint2.m + …``: base parameter ``kept`` in unscaled coefficients."""
+    terms = [names[kept]]
+    for d in torch.nonzero(row).flatten().tolist():
+        if d != kept:
+            c = float(row[d] * scale[kept] / scale[d])
+            terms.append(f"{'-' if c < 0 else '+'} {abs(c):.4g} {names[d]}")
+    return " ".join(terms)
 
 
 def _physical_start(robot: RobotModel, pi: torch.Tensor, scale: torch.Tensor) -> tuple[RobotModel, torch.Tensor]:
@@ -574,12 +639,19 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
     rel = torch.full((len(names),), torch.inf, dtype=tau.dtype)
     A = (Yf * (mask / sigma)[..., None]).reshape(-1, int(free.sum())) * scale[free]  # (N n, P_free)
     r = ((Y @ pi_ls - tau) * mask / sigma).reshape(-1)  # weighted residual (N n,)
-    rel[free], S = _relative_std(A, r, n, lags=window + K.shape[0])
+    rel[free], S, cov = _relative_std(A, r, n, lags=window + K.shape[0])
     # relative to the parameter's own URDF value (to its scale where that is 0): a claim of "within x %"
     # is about the value, however small it is against the torques (a tiny friction is not identified)
     reference = torch.where(pi0 != 0, pi0.abs(), scale)
     rel = rel * scale / reference
     identifiable = rel <= settings["tolerance"]
+
+    # -- base parameters: the combinations the data determine (module docstring)
+    free_idx = torch.nonzero(free).flatten()
+    kept, Kb = base_combinations(A, [names[k] for k in free_idx.tolist()])
+    T = torch.zeros(len(kept), len(names), dtype=tau.dtype)  # β = T π (unscaled)
+    T[:, free_idx] = Kb * scale[free_idx][kept, None] / scale[free_idx]
+    beta_std = (Kb @ cov @ Kb.T).diagonal().clamp(min=0).sqrt() * scale[free_idx][kept]
 
     # -- step 2: physical refinement
     start, start_friction = _physical_start(prior, pi_ls, scale)
@@ -597,9 +669,14 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
     rotor = model.armature[:n] / gear ** 2
     model = dataclasses.replace(model, actuators=dataclasses.replace(a, viscous=viscous, coulomb=coulomb,
                                                                      static=static, rotor_inertia=rotor))
+    beta0 = T @ pi0
+    beta_ref = torch.where(beta0.abs() > 1e-12 * scale[free_idx][kept], beta0.abs(), scale[free_idx][kept])
+    base = BaseParameters([base_name(k, Kb[b], [names[i] for i in free_idx.tolist()], scale[free_idx])
+                           for b, k in enumerate(kept)], T, beta_std / beta_ref,
+                          beta_std / beta_ref <= settings["tolerance"])
     out = Identification(model, friction, names, pi0, pi_ls, pi_id, scale, rel, identifiable, S,
                          samples={"train": data.count, "held_out": 0 if val is None else val.count},
-                         physical_ls=physical, kernel=K)
+                         physical_ls=physical, kernel=K, base=base)
     for split, parts, d in (("train", fit, data), ("held_out", held_out, val)):
         if d is not None and d.count:
             out.rmse[split] = {"identified": fit_rmse(model, plant, parts, K, d.mask),

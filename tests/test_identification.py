@@ -200,6 +200,63 @@ def test_identified_parameters_match_the_true_arm(mode, identified, truth):
 
 
 @pytest.mark.parametrize("mode", ["torque", "servo"])
+def test_base_parameters_are_the_closed_form_combinations(mode, identified, truth):
+    """The automatic base parameters of the planar 2R arm are its closed-form combinations (axis x, l_1 = 0.5 m),
+    one per informative direction; the claimed ones are within 5 % of the true arm's."""
+    res = identified[mode]
+    base = res.base
+    assert len(base.names) == int((res.singular_values > 1e-10 * res.singular_values[0]).sum())
+    assert "joint1.ixx + 0.25 joint2.m + 1 joint1.armature" in base.names
+    assert "joint1.hy + 0.5 joint2.m" in base.names
+    true = ident.standard_parameters(truth, FRICTION[mode])
+    closed = base_parameters(true, res.names)
+    for name, key in (("joint1.ixx + 0.25 joint2.m + 1 joint1.armature", "ixx1 + m2 l1^2 + a1"),
+                      ("joint1.hy + 0.5 joint2.m", "hy1 + m2 l1")):
+        k = base.names.index(name)
+        assert float(base.T[k] @ true) == pytest.approx(closed[key], rel=1e-12)
+        assert bool(base.identifiable[k]), name
+    beta, beta_true = base.T @ res.identified, base.T @ true
+    for k in torch.nonzero(base.identifiable).flatten().tolist():
+        if "static" in base.names[k]:
+            continue  # the Stribeck level: reported, not held to the 5 % (module docstring)
+        if abs(float(beta_true[k])) > 1e-9:
+            assert float(beta[k]) == pytest.approx(float(beta_true[k]), rel=0.05), base.names[k]
+
+
+@pytest.mark.slow
+def test_puma560_base_parameters_within_5_percent(tmp_path):
+    """A 6-joint arm: no single link inertial is identifiable, but the base parameters are (2 runs × 12 s,
+    inertials 1.2× and friction 1.3× the URDF's, 0.05° noise). Measured: 26 of 52 claimed, inertial
+    combinations within 2.6 % (3 runs; README)."""
+    from fnn_torch.plant import randomize_plant
+    from fnn_torch.reference import random_smooth
+
+    prior = load_robot("puma560")
+    plant = Plant(prior, mode="torque", sensor_noise=NOISE)
+    one = torch.ones(1, dtype=torch.float64)
+    true_plant = randomize_plant(plant, 1, values={"inertia_scale": 1.2 * one, "friction_scale": 1.3 * one})
+    for k in range(2):
+        ref = random_smooth(time_grid(SECONDS, DT), 1, 6, amplitude=0.6, bandwidth=1.0, n_components=6, seed=k)
+        log = record_log(true_plant, ComputedTorque(prior, kp=100.0, dt=DT), ref, dt=DT / 2, control_dt=DT, seed=k)
+        write_log(tmp_path / f"run{k}.npz", log["t"], log["q"], log["u"], joints=prior.joint_names)
+    fit, val = ident.torque_samples(load_logs(tmp_path, joints=prior.joint_names), plant, WINDOW, ORDER, held_out=0.2)
+    res = ident.identify(prior, plant, fit, val, SETTINGS, WINDOW, ORDER)
+    nb, n = prior.n_bodies, prior.dof
+    true = res.prior.clone()
+    true[:10 * nb] *= 1.2  # masses, first moments and inertias (armature unchanged)
+    true[10 * nb + n:] *= 1.3  # friction
+    beta, beta_true = res.base.T @ res.identified, res.base.T @ true
+    claimed = torch.nonzero(res.base.identifiable).flatten().tolist()
+    inertial = [k for k in claimed if "armature" not in res.base.names[k] and "viscous" not in res.base.names[k]
+                and "coulomb" not in res.base.names[k] and abs(float(beta_true[k])) > 1e-3]
+    assert len(inertial) >= 4, [res.base.names[k] for k in claimed]
+    for k in claimed:
+        if abs(float(beta_true[k])) > 1e-3:
+            tol = 0.10 if "viscous" in res.base.names[k] or "coulomb" in res.base.names[k] else 0.05
+            assert float(beta[k]) == pytest.approx(float(beta_true[k]), rel=tol), res.base.names[k]
+
+
+@pytest.mark.parametrize("mode", ["torque", "servo"])
 def test_held_out_fit_is_as_good_as_the_true_model(mode, identified):
     rm = identified[mode].rmse
     for j in range(2):

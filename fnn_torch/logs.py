@@ -9,7 +9,7 @@ of the arm under any controller, sampled at a fixed period:
   the URDF) or its index ``0 … n-1``. Other columns are ignored; lines starting with ``#`` are
   comments.
 * **NPZ**: arrays ``t`` (N,), ``q`` (N, n), ``u`` (N, n), optionally ``qd`` (N, n) and ``joints``
-  (n,) of joint names.
+  (n,) of joint names (the columns are then put in the robot's joint order).
 * **A directory**: every ``*.csv`` and ``*.npz`` in it, in name order, each its own run (nothing
   is differentiated across the boundary between two runs).
 
@@ -139,7 +139,7 @@ def load_logs(path, joints=None, dof: int | None = None) -> list[LogRun]:
     n = len(joints) if joints is not None else dof
     runs = []
     for f in files:
-        run = _read_csv(f, joints, n) if f.suffix.lower() == ".csv" else _read_npz(f, n)
+        run = _read_csv(f, joints, n) if f.suffix.lower() == ".csv" else _in_joint_order(_read_npz(f, n), joints)
         if n is None:
             n = run.dof
         _check_time(run)
@@ -244,6 +244,17 @@ def _read_npz(path: Path, n: int | None) -> LogRun:
     as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
     return LogRun(path, as_t(t), as_t(arrays["q"]), as_t(arrays["u"]),
                   as_t(arrays["qd"]) if "qd" in arrays else None, joints)
+
+
+def _in_joint_order(run: LogRun, joints) -> LogRun:
+    """An NPZ run whose ``joints`` array names its columns, in the robot's joint order (an error if they differ)."""
+    if joints is None or run.joints is None or run.joints == joints:
+        return run
+    if sorted(run.joints) != sorted(joints):
+        raise LogError(f"log {run.path}: its joints {list(run.joints)} are not the robot's {list(joints)}")
+    order = [run.joints.index(j) for j in joints]
+    return LogRun(run.path, run.t, run.q[:, order], run.u[:, order], None if run.qd is None else run.qd[:, order],
+                  tuple(joints), run.rows)
 
 
 def _row(run: LogRun, k: int) -> int:

@@ -118,6 +118,15 @@ def test_csv_columns_by_index_other_columns_ignored_and_comments(tmp_path):
     assert run.q.tolist() == [[1, 2], [5, 6], [9, 10]] and run.u[:, 1].tolist() == [4, 8, 12]
 
 
+def test_npz_columns_follow_its_joint_names(tmp_path):
+    t, q, u = _arrays(20)
+    write_log(tmp_path / "a.npz", t, q, u, joints=("elbow", "shoulder"))
+    (run,) = load_logs(tmp_path / "a.npz", joints=("shoulder", "elbow"))
+    assert torch.equal(run.q, q.flip(-1)) and torch.equal(run.u, u.flip(-1)) and run.joints == ("shoulder", "elbow")
+    with pytest.raises(LogError, match=r"a\.npz: its joints \['elbow', 'shoulder'\] are not the robot's \['a', 'b'\]"):
+        load_logs(tmp_path / "a.npz", joints=("a", "b"))
+
+
 def test_a_directory_is_several_runs_differentiated_apart(tmp_path):
     t, q, u = _arrays(60)
     write_log(tmp_path / "b.npz", t, q + 100.0, u)  # a jump between the runs must not leak into derivatives

@@ -106,6 +106,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--export", type=Path, help="an export dir (python export.py ...); default: export a fresh one")
     ap.add_argument("--format", choices=("numpy", "numba"), default="numba", help="of the fresh export")
+    ap.add_argument("--robot", help="the simulated arm: a built-in name or a URDF path (default: the export's robot "
+                                    "name, a built-in)")
     ap.add_argument("--duration", type=float, default=5.0, help="s of wall-clock control")
     ap.add_argument("--rate", type=float, default=500.0, help="control rate, Hz (must match the export's dt)")
     ap.add_argument("--amplitude", type=float, default=0.3, help="rad, reference sine on every joint")
@@ -134,7 +136,10 @@ def main(argv=None) -> int:
         if abs(m["dt"] - period) > 1e-9:
             ap.error(f"--rate {args.rate} Hz is a period of {period} s, but the export integrates with "
                      f"dt = {m['dt']} s; use --rate {1 / m['dt']:g}")
-        robot = fnn_torch.load_robot(m["robot"]["name"])
+        try:
+            robot = fnn_torch.load_robot(args.robot or m["robot"]["name"])
+        except (ValueError, OSError) as exc:
+            ap.error(f"cannot load the arm to simulate ({exc}); give --robot <built-in name or URDF path>")
         if robot.fingerprint() != m["robot"]:
             print(f"note: the plant's {robot.name} differs from the export's nominal model {m['robot']} "
                   "(locked joints or another URDF): the loop still runs", file=sys.stderr)

@@ -257,15 +257,15 @@ def _train(*args, cwd=REPO):
     return subprocess.run([sys.executable, "train.py", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
-def test_train_py_data_end_to_end_and_refusals(tmp_path):
-    config = _config("robot=one_link", "scenario=experiment_sine", f"data={tmp_path / 'logs'}")
+def test_train_py_data_end_to_end_and_refusals(tmp_path, capsys):
+    import train  # the training run in this process (the command line is checked below)
+
+    config = _config("robot=one_link", "scenario=experiment_sine", "trainer=smoke", f"data={tmp_path / 'logs'}")
     (tmp_path / "logs").mkdir()
     _servo_log(build_experiment(config), tmp_path / "logs" / "run0.npz", seconds=6.0)
     run_dir = tmp_path / "run"
-    out = _train("robot=one_link", "scenario=experiment_sine", "trainer=smoke", f"data={tmp_path / 'logs'}",
-                 f"hydra.run.dir={run_dir}")
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "FF-NN from logs: held-out RMSE j0" in out.stdout
+    train.train(config, run_dir)
+    assert "FF-NN from logs: held-out RMSE j0" in capsys.readouterr().out
     metrics = load_checkpoint(run_dir / "checkpoints" / "ffnn.pt")["metrics"]
     assert metrics["data"] == str(tmp_path / "logs") and metrics["samples"] > 1000
     assert len(metrics["held_out_rmse"]) == 1 and 0 < metrics["held_out_rmse"][0] < 0.1  # rad, u is a position

@@ -103,10 +103,7 @@ KILLS = {
 }
 
 
-# the first case's kill points (stage 1 after a save) are covered by the other two (a stage-1 kill mid-write, a
-# stage-2 kill after a save): it runs under -m slow, keeping the default suite inside its budget
-@pytest.mark.parametrize("kills", [pytest.param(v, id=k, marks=pytest.mark.slow) if k == "stage 1, after a save"
-                                   else pytest.param(v, id=k) for k, v in KILLS.items()])
+@pytest.mark.parametrize("kills", list(KILLS.values()), ids=list(KILLS))
 def test_killed_runs_resume_to_the_uninterrupted_result(reference_run, tmp_path, kills):
     run_dir = tmp_path / "run"
     for i, kill in enumerate(kills):

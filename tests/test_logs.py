@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import subprocess
 import sys
@@ -253,12 +254,20 @@ def test_saturated_samples_are_left_out(tmp_path):
     assert not bool(((fit.t >= t[100]) & (fit.t <= t[149])).any())
 
 
+def _train_script():
+    """``train.py`` as a module, for a run in this process (the repo root is not on sys.path under ``pytest``)."""
+    spec = importlib.util.spec_from_file_location("train_script", REPO / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _train(*args, cwd=REPO):
     return subprocess.run([sys.executable, "train.py", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
 
 
 def test_train_py_data_end_to_end_and_refusals(tmp_path, capsys):
-    import train  # the training run in this process (the command line is checked below)
+    train = _train_script()  # the training run in this process (the command line is checked below)
 
     config = _config("robot=one_link", "scenario=experiment_sine", "trainer=smoke", f"data={tmp_path / 'logs'}")
     (tmp_path / "logs").mkdir()
@@ -280,7 +289,7 @@ def test_train_py_data_end_to_end_and_refusals(tmp_path, capsys):
 
 
 def test_data_refusals_before_any_work(tmp_path):
-    import train
+    train = _train_script()
 
     bad = tmp_path / "bad.csv"
     bad.write_text("t,q_joint1,u_joint1\n0,0,0\n0.002,0,0\n")

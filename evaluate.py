@@ -41,7 +41,6 @@ from fnn_torch.cli import run_cli, save_config_dir
 from fnn_torch.config import (
     ConfigError,
     Experiment,
-    build_experiment,
     build_scenario,
     validate,
     validate_evaluate,
@@ -58,7 +57,15 @@ from fnn_torch.evaluation import (
 )
 from fnn_torch.metrics import METRIC_UNITS
 from fnn_torch.rollout import simulate
-from fnn_torch.rundir import RunDir, config_diff, load_controllers, read_run_dir, removed_if_left_empty
+from fnn_torch.rundir import (
+    RUN_SECTIONS,
+    RunDir,
+    config_diff,
+    load_controllers,
+    read_run_dir,
+    removed_if_left_empty,
+    run_experiment,
+)
 
 CONF = Path(__file__).resolve().parent / "conf"
 REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "reversal_rmse", "lag", "effort",
@@ -179,9 +186,8 @@ def evaluate(cfg: dict, out_dir: Path) -> dict:
 
 def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict) -> Run:
     """A run's experiment, controllers and scenarios, checked: a scenario that cannot run is an error here."""
-    sections = ["robot", "plant", "controller", "baselines", "trainer"]
-    train_cfg = validate(train_cfg, sections=sections)
-    exp = build_experiment({**{k: train_cfg[k] for k in sections}, "dtype": cfg["dtype"], "device": cfg["device"]})
+    train_cfg = validate(train_cfg, sections=list(RUN_SECTIONS))
+    exp = run_experiment(train_cfg, cfg["dtype"], cfg["device"])
     status = run_status(ckpt_dir, exp)
     controllers = load_controllers(ckpt_dir, exp)
     trainer = train_cfg["trainer"]

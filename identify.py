@@ -27,11 +27,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from fnn_torch import identification as ident
 from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import build_plant, locked_joints, robot_dir_name, trial, validate
-from fnn_torch.logs import LogSettings, load_logs
+from fnn_torch.config import build_plant, check_top_level, locked_joints, robot_dir_name, trial, validate
+from fnn_torch.logs import load_logs
 from fnn_torch.robot import load_robot
 from fnn_torch.rundir import RunDirError, removed_if_left_empty
-from fnn_torch.schema import ConfigError, at_least, check_section, rule
+from fnn_torch.schema import ConfigError, at_least, rule
 
 TOP_LEVEL = {
     "data": rule(lambda v: isinstance(v, str) and v != "", "a log file (.csv, .npz) or a directory of them"),
@@ -48,16 +48,8 @@ def check(cfg: dict) -> dict:
     if unknown:
         keys = ", ".join([*TOP_LEVEL, "robot", "plant", "logs", "identify"])
         raise ConfigError(f"config key {unknown[0]} is unknown; keys: {keys}")
-    for key, r in TOP_LEVEL.items():
-        if key not in cfg:
-            raise ConfigError(f"config key {key} is missing")
-        if not r.metadata["rule"].ok(cfg[key]):
-            raise ConfigError(f"config key {key} is {cfg[key]!r}; allowed: {r.metadata['rule'].allowed}")
-    cfg = validate(cfg, sections=["robot", "plant"])
-    cfg["logs"] = check_section(cfg.get("logs"), LogSettings, "logs")
-    if cfg["logs"]["order"] >= cfg["logs"]["window"]:
-        raise ConfigError(f"config key logs.order is {cfg['logs']['order']}; allowed: an integer in [2, logs.window) "
-                          f"= [2, {cfg['logs']['window']})")
+    check_top_level(cfg, TOP_LEVEL)
+    cfg = validate(cfg, sections=["robot", "plant", "logs"])  # logs: train.py's section and its order < window rule
     cfg["identify"] = ident.check_settings(cfg.get("identify"))
     if cfg["plant"]["payload"]:
         raise ConfigError(f"config key plant.payload is {cfg['plant']['payload']}; allowed: 0 (what the arm carried "

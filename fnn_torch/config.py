@@ -43,7 +43,8 @@ from .schema import (
 from .training import LOSSES, LR_SCHEDULES
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
-           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints", "trial"]
+           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints", "trial",
+           "check_top_level"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -236,7 +237,7 @@ def validate(cfg: dict, sections=None) -> dict:
         if unknown:
             raise ConfigError(f"config key {unknown[0]} is unknown; top-level keys: "
                               + ", ".join([*TOP_LEVEL, "controller", *SECTIONS]))
-        _check_top_level(cfg, TOP_LEVEL)
+        check_top_level(cfg, TOP_LEVEL)
         _check_device(cfg["device"])
     names = [s for s in (sections or [*SECTIONS, "controller"])]
     for name in names:
@@ -300,7 +301,7 @@ def validate_evaluate(cfg: dict) -> dict:
     unknown = sorted(set(cfg) - set(EVALUATE_TOP_LEVEL) - {"scenario", "hydra"})
     if unknown:
         raise ConfigError(f"config key {unknown[0]} is unknown; keys: {', '.join([*EVALUATE_TOP_LEVEL, 'scenario'])}")
-    _check_top_level(cfg, EVALUATE_TOP_LEVEL)
+    check_top_level(cfg, EVALUATE_TOP_LEVEL)
     given = [k for k in ("run_dir", "checkpoint", "runs") if cfg[k] is not None]
     if len(given) > 1:
         raise ConfigError(f"config keys {' and '.join(f'{k}={cfg[k]!r}' for k in given)} are given together; "
@@ -310,7 +311,7 @@ def validate_evaluate(cfg: dict) -> dict:
     return cfg
 
 
-def _check_top_level(cfg: dict, rules: dict) -> None:
+def check_top_level(cfg: dict, rules: dict) -> None:
     for key, r in rules.items():
         if key not in cfg:
             raise ConfigError(f"config key {key} is missing")

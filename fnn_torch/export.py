@@ -728,15 +728,14 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
     Default ``out_dir``: ``outputs/export/<run dir name>-<controller>-<format>``.
     """
     from .checkpoint import CheckpointError
-    from .config import build_experiment, validate
-    from .rundir import load_controllers, read_run_dir
+    from .config import validate
+    from .rundir import RUN_SECTIONS, load_controllers, read_run_dir, run_experiment
 
     if format not in FORMATS:
         raise ExportError(f'unknown export format "{format}"; choose one of {", ".join(FORMATS)}')
     run_dir = Path(run_dir)
     ckpt_dir, train_cfg = read_run_dir(run_dir)
-    sections = ["robot", "plant", "controller", "baselines", "trainer"]
-    train_cfg = validate(train_cfg, sections=sections)
+    train_cfg = validate(train_cfg, sections=list(RUN_SECTIONS))
     main_name = train_cfg["controller"]["name"]
     name = controller or main_name
     if name not in EXPORTABLE:
@@ -744,7 +743,7 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
         raise ExportError(f"controller {name!r} {why}; exportable: {', '.join(EXPORTABLE)}")
     out_dir = Path(out_dir) if out_dir else Path("outputs") / "export" / f"{run_dir.name}-{name}-{format}"
     _check_out_dir(out_dir, overwrite)
-    exp = build_experiment({**{k: train_cfg[k] for k in sections}, "dtype": "float64", "device": "cpu"})
+    exp = run_experiment(train_cfg, "float64", "cpu")
     found = load_controllers(ckpt_dir, exp, require_main=False)
     if name not in found:
         raise CheckpointError(f"{ckpt_dir} lacks the checkpoints of controller {name!r} (did the run stop before "

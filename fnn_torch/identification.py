@@ -76,7 +76,7 @@ import yaml
 
 from . import dynamics
 from .friction import FrictionParams, friction_torque
-from .logs import LogRun, savgol_coefficients, smooth
+from .logs import LogRun, correlate, held_out_cut, savgol_coefficients, smooth
 from .plant import Plant
 from .robot import Actuators, LearnableRobot, RobotModel
 from .schema import at_least, boolean, check_section, positive
@@ -164,7 +164,7 @@ def torque_samples(runs: list[LogRun], plant: Plant, window: int, order: int, ve
         if not exclude_saturated:
             bad = torch.zeros_like(bad)
         s = TorqueSamples(q, qd, qdd, tau, bad)
-        cut = q.shape[0] - int(round(held_out * q.shape[0]))
+        cut = held_out_cut(q.shape[0], held_out)
         fit.append(TorqueSamples(*(x[:cut] for x in dataclasses.astuple(s))))
         if cut < q.shape[0]:
             val.append(TorqueSamples(*(x[cut:] for x in dataclasses.astuple(s))))
@@ -181,15 +181,6 @@ def acceleration_kernel(window: int, order: int) -> torch.Tensor:
     """
     c2 = savgol_coefficients(window, order, 2)
     return torch.cumsum(torch.cumsum(c2, 0), 0)[:window - 2]
-
-
-def _filter(x: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Σ_j K_j x(k + j) along time, valid part: (N, ...) → (N - len(K) + 1, ...)."""
-    w = x.shape[0] - K.shape[0] + 1
-    out = K[0] * x[:w]
-    for j in range(1, K.shape[0]):
-        out = out + K[j] * x[j:j + w]
-    return out
 
 
 def _centre(x: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -326,12 +317,12 @@ def design(robot: RobotModel, parts: list[TorqueSamples], K: torch.Tensor, frict
         zero = torch.zeros_like(s.q)
         q, qdd = _centre(s.q, K), _centre(s.qdd, K)
         if with_regressor:
-            Y = _filter(regressor(robot, s.q, s.qd, zero, friction, eps, stribeck_velocity), K)
+            Y = correlate(regressor(robot, s.q, s.qd, zero, friction, eps, stribeck_velocity), K)
             Y = Y + regressor(level, q, torch.zeros_like(q), qdd, friction, eps, stribeck_velocity)  # M(q) q̈ part
         else:
             Y = q.new_zeros(q.shape[0], q.shape[1], 0)
         mask = ~_centre(_dilate(s.bad, h), K)
-        out.append((Y, _filter(s.tau, K), mask, _centre(s.qd, K), qdd))
+        out.append((Y, correlate(s.tau, K), mask, _centre(s.qd, K), qdd))
     if not out:
         return None
     return Design(*(torch.cat(x) for x in zip(*out)))
@@ -347,7 +338,7 @@ def model_torque(robot: RobotModel, friction: tuple[str, ...], coefficients: dic
         if s.q.shape[0] < K.shape[0]:
             continue
         h = dynamics.bias_torques(robot, s.q, s.qd) + friction_torque(friction, s.qd, params)
-        out.append(_filter(h, K) + dynamics.mass_matrix_times(robot, _centre(s.q, K), _centre(s.qdd, K)))
+        out.append(correlate(h, K) + dynamics.mass_matrix_times(robot, _centre(s.q, K), _centre(s.qdd, K)))
     return torch.cat(out)
 
 
@@ -590,7 +581,7 @@ def fit_rmse(robot: RobotModel, plant: Plant, parts: list[TorqueSamples], K: tor
     a = robot.actuators
     tau = model_torque(robot, plant.friction, {"viscous": a.viscous, "coulomb": a.coulomb, "static": a.static},
                        plant.friction_eps, plant.stribeck_velocity, parts, K)
-    target = torch.cat([_filter(s.tau, K) for s in parts if s.q.shape[0] >= K.shape[0]])
+    target = torch.cat([correlate(s.tau, K) for s in parts if s.q.shape[0] >= K.shape[0]])
     w = mask.to(tau.dtype)
     r = (tau - target) * w
     return ((r * r).sum(0) / w.sum(0).clamp(min=1)).sqrt().tolist()

@@ -44,7 +44,7 @@ import torch
 from .schema import at_least, boolean, one_of, rule
 
 __all__ = ["LogError", "LogRun", "Motion", "LogSettings", "VELOCITY_SOURCES", "LOG_SUFFIXES", "load_logs",
-           "savgol_coefficients", "smooth", "samples", "write_log", "record_log"]
+           "savgol_coefficients", "correlate", "held_out_cut", "smooth", "samples", "write_log", "record_log"]
 
 LOG_SUFFIXES = (".csv", ".npz")
 VELOCITY_SOURCES = ("smoothed", "measured")
@@ -305,10 +305,18 @@ def savgol_coefficients(window: int, order: int, deriv: int, at: float = 0.0) ->
     return torch.stack(rows).sum(0) / scale**deriv
 
 
-def _filter(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Valid-mode correlation along time: (N, n) → (N - window + 1, n)."""
+def correlate(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Σ_j w_j x(k + j) along time, valid part: (N, ...) → (N - len(w) + 1, ...)."""
     w = x.shape[0] - weights.shape[0] + 1
-    return torch.stack([x[i:i + w] for i in range(weights.shape[0])], 0).mul(weights[:, None, None]).sum(0)
+    out = weights[0] * x[:w]
+    for j in range(1, weights.shape[0]):
+        out = out + weights[j] * x[j:j + w]
+    return out
+
+
+def held_out_cut(length: int, held_out: float) -> int:
+    """Where a run of ``length`` samples splits: the first ``cut`` fitted, the last ``held_out`` fraction held out."""
+    return length - int(round(held_out * length))
 
 
 def smooth(run: LogRun, window: int, order: int, velocity: str = "smoothed", input_delay: float = 0.0) -> Motion:
@@ -330,8 +338,8 @@ def smooth(run: LogRun, window: int, order: int, velocity: str = "smoothed", inp
         raise LogError(f"log {run.path}: logs.velocity is measured but the log has no qd_<j> columns; "
                        "add them or set logs.velocity=smoothed")
     T, m = run.period, window // 2
-    u = _filter(run.u, savgol_coefficients(window, order, 0))
-    q, qd, qdd = (_filter(run.q, savgol_coefficients(window, order, d, at=input_delay)) / T**d for d in range(3))
+    u = correlate(run.u, savgol_coefficients(window, order, 0))
+    q, qd, qdd = (correlate(run.q, savgol_coefficients(window, order, d, at=input_delay)) / T**d for d in range(3))
     inner = slice(m, run.t.shape[0] - m)
     if velocity == "measured":
         qd = run.qd[inner]
@@ -348,7 +356,7 @@ def samples(runs: list[LogRun], window: int, order: int, velocity: str = "smooth
     fit, val = [], []
     for run in runs:
         m = smooth(run, window, order, velocity, input_delay)
-        cut = m.t.shape[0] - int(round(held_out * m.t.shape[0]))
+        cut = held_out_cut(m.t.shape[0], held_out)
         if cut < 1:
             raise LogError(f"log {run.path}: nothing left to fit after holding out {held_out:.0%} of its samples")
         fit.append(m.select(slice(0, cut)))

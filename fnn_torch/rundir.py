@@ -23,12 +23,13 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
+from .config import build_experiment
 from .registry import compared_controllers, controller_spec
 from .schema import ConfigError
 from .serialization import controller_to_dict
 
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",
-           "load_controllers"]
+           "load_controllers", "RUN_SECTIONS", "run_experiment"]
 
 STAGES = ("ffnn", "main", "pid", "fgs_pid", "eval", "done")  # a run's stages in order; last.pt says which one it is in
 OUTPUTS = ("checkpoints", "tb", "eval.md", ".hydra")  # what a run writes (what overwrite=true removes)
@@ -166,6 +167,14 @@ def removed_if_left_empty(path: Path, top: Path | None = None):
 
 
 # -- reading a finished (or stopped) run: evaluate.py and export.py ---------------------------------
+RUN_SECTIONS = ("robot", "plant", "controller", "baselines", "trainer")  # what evaluating or exporting a run reads
+
+
+def run_experiment(train_cfg: dict, dtype: str, device: str):
+    """The run's config.Experiment from its config validated on :data:`RUN_SECTIONS`, on ``dtype`` and ``device``."""
+    return build_experiment({**{k: train_cfg[k] for k in RUN_SECTIONS}, "dtype": dtype, "device": device})
+
+
 def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
     """(checkpoint dir, training config as plain data) of a train run dir."""
     config_file = Path(run_dir) / ".hydra" / "config.yaml"

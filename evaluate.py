@@ -91,6 +91,7 @@ class Run:
     scenarios: list  # (Scenario, grid or None), those that apply to this robot
     skipped: list[str]  # why the others were skipped (scenario=all)
     optimal: dict | None = None  # options of the optimal row (evaluation.OPTIMAL_OPTIONS), None: no row
+    convergence: bool = False  # rerun every controller at the check step (evaluation.convergence_step)
 
 
 def locate(cfg: dict) -> tuple[Path, dict]:
@@ -211,8 +212,9 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict) -> Run:
             raise ConfigError(msg)
         else:
             skipped.append(msg)
+    convergence = trainer["eval_check"] if cfg["check_convergence"] is None else cfg["check_convergence"]
     return Run(ckpt_dir.parent, ckpt_dir, train_cfg, exp, status, controllers, rollout, scenarios, skipped,
-               cfg["optimal"])
+               cfg["optimal"], convergence)
 
 
 def evaluate_run(run: Run, fig_dir: Path | None = None, writer: SummaryWriter | None = None,
@@ -230,7 +232,7 @@ def evaluate_run(run: Run, fig_dir: Path | None = None, writer: SummaryWriter | 
             result = robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir)
         else:
             result = evaluate_scenario(scenario, run.exp.plant, run.controllers, optimal=run.optimal,
-                                       optimal_cache=optimal_cache, **run.rollout)
+                                       optimal_cache=optimal_cache, convergence=run.convergence, **run.rollout)
             if fig_dir is not None:
                 scenario_figures(scenario, result, run.exp.plant, run.controllers, run.rollout, fig_dir, writer)
         trajectories = result.pop("trajectories", None) or {}

@@ -120,7 +120,8 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
             eval_scenario = dataclasses.replace(scenario, horizon=trainer["eval_horizon"])
             result = evaluate_scenario(eval_scenario, exp.plant, controllers, dt=trainer["eval_dt"],
                                        control_dt=exp.control_dt,
-                                       integrator=trainer["eval_integrator"], compile=trainer["compile"])
+                                       integrator=trainer["eval_integrator"], compile=trainer["compile"],
+                                       convergence=trainer["eval_check"])
             table = format_table(result) + "\n\n" + verdict(result)
             print(table)
             (run_dir / "eval.md").write_text(table + "\n")

@@ -186,6 +186,7 @@ class TrainerSection:
     lr_schedule: str = one_of(LR_SCHEDULES)
     lr_final: float = rule(lambda v: 0 < v <= 1, "a fraction in (0, 1] of the learning rate")
     select: str = one_of(SELECTIONS)
+    eval_check: bool = boolean(default=False)  # added later: runs saved without it had no check
 
 
 @dataclass
@@ -287,6 +288,8 @@ EVALUATE_TOP_LEVEL = {
     "horizon": positive(optional=True), "dt": positive(optional=True),
     "integrator": one_of(INTEGRATORS, optional=True), "compile": one_of(COMPILE_MODES, optional=True),
     "overwrite": boolean(),
+    "check_convergence": rule(lambda v: isinstance(v, bool), "true or false (the run's trainer.eval_check)",
+                              optional=True),
     "optimal": rule(_optimal_options, "null or {max_iterations: int >= 1, tolerance: > 0} (the optimal row's options)",
                     optional=True),
 }

@@ -24,7 +24,8 @@ from torch import nn
 from . import dynamics
 from .robot import RobotModel
 
-__all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "TorqueToServo", "integrate_error"]
+__all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "TorqueToServo", "integrate_error",
+           "derivative_flip_limit"]
 
 
 def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
@@ -49,6 +50,45 @@ def integrate_error(integral, e, dt: float, limit: float, saturated_high=None, s
         e = torch.where(frozen, torch.zeros_like(e), e)
     new = torch.add(integral, e, alpha=dt)  # ∫e + e dt
     return torch.clamp(new, -limit, limit) if math.isfinite(limit) else new
+
+
+def derivative_flip_limit(nominal: RobotModel, mode: str, control_dt: float, servo=None, poses: int = 64,
+                          seed: int = 0) -> float:
+    """The derivative gain at which a zero-order-hold loop of period T = ``control_dt`` flips (s or 1/s).
+
+    A controller that feeds back ``u_k = -k_d q̇(t_k)`` and holds it for T destabilises the arm's fastest
+    velocity mode once one period's closed-loop factor passes -1 (chatter at the Nyquist frequency).
+
+    * servo (eq. 9): inside a period, ``M q̈ = -D q̇ + B u`` with D = K_τ K_a K_v and B = K_τ K_a K_p
+      (so B = (K_p/K_v) D); each eigen-mode λ of M̂⁻¹ D decays by φ = e^(-λT) and the held command adds
+      -(1 - φ)(K_p/K_v) k_d: the flip is at ``k_d = (K_v/K_p)(1 + φ)/(1 - φ)``, smallest for the fastest
+      mode, never below K_v/K_p. λ is maximised over the zero pose and ``poses`` poses drawn in the
+      joint limits (``seed``).
+    * torque, decoupled by M̂(q) (u in rad/s²): ``q̇_{k+1} = (1 - T k_d) q̇_k``, the flip at ``k_d = 2/T``.
+
+    The position and integral terms and the plant's friction move the true limit a little; take a margin.
+    """
+    if not (control_dt > 0 and math.isfinite(control_dt)):
+        raise ValueError(f"control_dt must be a positive number of seconds, got {control_dt!r}")
+    if mode == "torque":
+        return 2.0 / control_dt
+    if mode != "servo":
+        raise ValueError(f'unknown mode "{mode}"; choose one of torque, servo')
+    if servo is None:
+        raise ValueError("mode servo needs the servo loop (fnn_torch.actuators.ServoLoop)")
+    dtype = nominal.dtype
+    lo, hi = (torch.nan_to_num(x.to(dtype), nan=0.0, posinf=math.pi, neginf=-math.pi).clamp(-math.pi, math.pi)
+              for x in (nominal.lower, nominal.upper))
+    gen = torch.Generator().manual_seed(seed)
+    u01 = torch.rand(poses, nominal.dof, generator=gen, dtype=torch.float64).to(dtype=dtype, device=lo.device)
+    q = torch.cat([torch.zeros(1, nominal.dof, dtype=dtype, device=lo.device), lo + (hi - lo) * u01])  # (P, n)
+    _, damping = servo.equivalent_gains(nominal.actuators.motor_constant.to(dtype))  # (n,) N m s/rad
+    with torch.no_grad():
+        M = dynamics.mass_matrix(nominal, q, check=False)  # (P, n, n)
+        s = damping.sqrt()
+        lam = torch.linalg.eigvalsh(s[:, None] * torch.linalg.inv(M) * s[None, :]).amax()  # eig(M⁻¹D), symmetrised
+    phi = math.exp(-float(lam) * control_dt)
+    return servo.kv / servo.kp * (1.0 + phi) / (1.0 - phi)
 
 
 class Controller:

@@ -31,7 +31,7 @@ from .rollout import SimulationError, Trajectory, simulate
 __all__ = ["Scenario", "scenario_reference", "run_controllers", "trajectory_metrics", "evaluate_scenario",
            "robustness_grid", "format_table", "finished_controllers", "divergence_reason", "DEFAULT_TABLE_METRICS",
            "GRID_AXES", "HOMES", "home_pose", "scenario_plant", "mean_rmse", "check_limits", "status", "verdict",
-           "scenario_applies"]
+           "scenario_applies", "convergence_step", "CONVERGENCE_METRICS", "CONVERGENCE_TOLERANCE"]
 
 DEFAULT_TABLE_METRICS = ("rmse", "max_abs_error", "iae", "effort", "saturation_fraction")
 HOMES = ("zero", "mid_range")
@@ -39,6 +39,37 @@ SATURATED = 0.5  # a joint at its actuator limit more than this fraction of the 
 GRID_AXES = ("payload", "friction_scale", "inertia_scale")  # robustness grid: kg, x nominal friction, x inertia
 OPTIMAL = "optimal"  # the name of the best-achievable row (fnn_torch.optimal)
 OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "method")  # what optimal= may set
+
+
+# A simulated number counts once halving the step moves it by less than CONVERGENCE_TOLERANCE (SPEC §10).
+# Each headline metric's change is |a - b| / max(|b|, floor): the floor, in the metric's unit, keeps a value
+# near zero (a 0.01 % overshoot) from reading as a large relative move.
+CONVERGENCE_TOLERANCE = 0.01
+CONVERGENCE_METRICS = {"rmse": 0.0, "max_abs_error": 0.0, "overshoot": 0.1, "settling_time": 0.0,
+                       "steady_state_error": 1e-6}
+
+
+def convergence_step(dt: float, control_dt: float) -> float:
+    """The step the check compares ``dt`` with: 2 dt when it still divides the control period (then ``dt`` is the
+    finer of the pair, the reported one is the better converged), else dt / 2."""
+    ratio = control_dt / (2 * dt)
+    return 2 * dt if ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6 else dt / 2
+
+
+def _metric_change(values: dict, check: dict) -> tuple[float, str]:
+    """(largest relative change over CONVERGENCE_METRICS and joints, "metric jN" where it is)."""
+    worst, where = 0.0, ""
+    for metric, floor in CONVERGENCE_METRICS.items():
+        for j, (a, b) in enumerate(zip(values.get(metric) or [], check.get(metric) or [])):
+            if a is None and b is None:
+                continue
+            if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)):
+                change = 0.0 if a == b else math.inf
+            else:
+                change = abs(a - b) / max(abs(a), floor) if max(abs(a), floor) > 0 else 0.0
+            if not change <= worst:
+                worst, where = change, f"{metric} j{j}"
+    return worst, where
 
 
 @dataclass(frozen=True)
@@ -155,6 +186,7 @@ def trajectory_metrics(traj: Trajectory, plant: Plant, step: bool = False) -> di
     (:func:`fnn_torch.metrics.reversal_error`) and the phase lag after the start-up transient."""
     out = M.tracking_metrics(traj.t, traj.error)
     out.update(M.effort_metrics(traj.t, traj.u, traj.tau, _actuator_limit(plant)))
+    out["nyquist_energy"] = M.nyquist_energy(traj.u)
     if step:
         out.update(M.step_metrics(traj.t, traj.q, traj.q_ref))
     elif traj.t.shape[0] >= 10:
@@ -196,7 +228,7 @@ def _undefined(names, dof: int) -> dict[str, list[None]]:
 
 
 def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, optimal: dict | None = None,
-                      optimal_cache: dict | None = None, **rollout) -> dict:
+                      optimal_cache: dict | None = None, convergence: bool = False, **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here).
 
     Returns ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}, "trajectories"}``
@@ -211,6 +243,11 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     trajectory. None (default): no row. ``optimal_cache``: a dict shared by evaluations of the same
     plant and scenario (the seeds of one experiment): the row is computed once per scenario name and
     reused, since it depends on the plant and the reference only.
+
+    ``convergence=True`` runs every controller again at :func:`convergence_step` of ``dt`` and adds
+    ``result["convergence"] = {"dt", "check_dt", "tolerance", "controllers": {name: {"change", "where",
+    "converged"}}}``: the largest relative move of a headline metric (:data:`CONVERGENCE_METRICS`); a
+    controller that moves by more than :data:`CONVERGENCE_TOLERANCE` gets "not converged" in its status.
     """
     if optimal is not None:
         if not isinstance(optimal, dict):
@@ -246,6 +283,8 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
             continue
         result["controllers"][name] = M.summarize(values)
         trajs[name] = traj
+    if convergence:
+        _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout)
     if optimal is not None:
         _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout,
                      optimal_cache)
@@ -257,6 +296,23 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     _add_status(result, ref)
     result["trajectories"] = trajs
     return result
+
+
+def _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout) -> None:
+    """Every finished controller again at the check step; its largest headline-metric move (see evaluate_scenario)."""
+    dt = rollout.get("dt", 1e-3)
+    check_dt = convergence_step(dt, control_dt)
+    out = {}
+    for name in trajs:
+        try:
+            traj = run_controllers(plant, {name: controllers[name]}, ref,
+                                   **{**rollout, "dt": check_dt, "control_dt": control_dt})[name]
+            change, where = _metric_change(result["controllers"][name],
+                                           M.summarize(trajectory_metrics(traj, plant, scenario.step)))
+        except SimulationError:
+            change, where = math.inf, f"diverged at dt = {check_dt:g} s"
+        out[name] = {"change": change, "where": where, "converged": change <= CONVERGENCE_TOLERANCE}
+    result["convergence"] = {"dt": dt, "check_dt": check_dt, "tolerance": CONVERGENCE_TOLERANCE, "controllers": out}
 
 
 def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout, cache=None) -> None:
@@ -292,6 +348,11 @@ def _add_status(result: dict, ref: Reference) -> None:
     bar = standstill_rmse(ref).tolist()
     gone = result.get("diverged", {})
     result["status"] = {n: "diverged" if n in gone else status(v, bar) for n, v in result["controllers"].items()}
+    for name, check in result.get("convergence", {}).get("controllers", {}).items():
+        if not check["converged"]:
+            note = (f"not converged ({check['where']} moves {100 * check['change']:.3g} % between dt = "
+                    f"{result['convergence']['dt']:g} and {result['convergence']['check_dt']:g} s)")
+            result["status"][name] = note if result["status"][name] == "ok" else f"{result['status'][name]}; {note}"
 
 
 def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, **rollout) -> dict:

@@ -63,13 +63,14 @@ FB_KINDS = {"none": 0, "fngs": 1, "pid": 2, "fgs_pid": 3}  # flags[3]
 MEMBERSHIPS = {"gaussian": 0, "bell": 1, "triangular": 2}  # flags[4] of the FN-GS
 DEFUZZIFICATIONS = {"singleton": 0, "paper": 1}  # flags[4] of the fuzzy gain-scheduled PID
 COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u_fb, RNEA(q, q̇, u_fb)
-# flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on
+# flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on;
+# flags[8]: the FN-GS's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
                  "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
                  "R0", "R1", "R2", "P0", "P1", "axis", "mass", "h", "Io", "armature", "gravity", "coordinate",
                  "multiplier", "offset")
 BODY_COLUMNS = 34  # workspace per body (see _rnea)
-SCRATCH_COLUMNS = 16  # workspace per joint (see _step)
+SCRATCH_COLUMNS = 17  # workspace per joint (see _step)
 
 
 class ExportError(ValueError):
@@ -202,10 +203,11 @@ def _log_membership(kind, x, c, width):
 
 
 def _fngs(j, flags, centers, widths, scales, rule_gains, e_p, e_v, integral, scratch):
-    """u_FN,j = K_p e_p + K_i ∫e_p + K_v e_v with eq. 30's scheduled gains K = Σ_i μ̄_i k_i (eq. 18-19, 26).
+    """u_FN,j = K_p e_p + K_i ∫e_p + K_v e_v with eq. 30's scheduled gains K = Σ_i μ̄_i k_i (eq. 18-19, 26);
+    with ``flags[8]`` (incremental integral) u_FN,j = K_p e_p + z + K_v e_v, z the state.
 
     μ̄_(3 i1 + i2) = Ā_i1(e_p / s_p) Ā_i2(e_v / s_v), each input's memberships normalised as a softmax of
-    log A (``scratch[j][0:6]``), as the torch FN-GS does.
+    log A (``scratch[j][0:6]``), as the torch FN-GS does. K_i goes to ``scratch[j][16]``.
     """
     row = scratch[j]
     for inp in range(2):
@@ -230,6 +232,9 @@ def _fngs(j, flags, centers, widths, scales, rule_gains, e_p, e_v, integral, scr
             kp += mu * rule_gains[j][0][r]
             ki += mu * rule_gains[j][1][r]
             kv += mu * rule_gains[j][2][r]
+    row[16] = ki
+    if flags[8] == 1:
+        return (kp * e_p + integral) + kv * e_v
     return (kp * e_p + ki * integral) + kv * e_v
 
 
@@ -288,7 +293,7 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
     u = u_FF + C(u_fb), u_fb the FN-GS (``flags[3] = 1``), PID (2) or fuzzy gain-scheduled PID (3) feedback on
     e = q_ref - q, ė = q̇_ref - q̇, C = identity, M̂(q) · or RNEA(q, q̇, ·) by ``flags[5]``; a PID alone adds
     q_ref with ``flags[6]`` (servo mode).
-    ``scratch[j]``: 0-13 memberships, 15 u_fb (then C(u_fb)).
+    ``scratch[j]``: 0-13 memberships, 15 u_fb (then C(u_fb)), 16 the FN-GS's K_i.
     """
     n = len(q)
     for k in range(n):
@@ -319,7 +324,13 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
         if limited == 1:
             v = min(max(v, -output_limit), output_limit)
         scratch[j][15] = v
-        if flags[3] != 0:
+        if flags[3] == 1 and flags[8] == 1:  # z += K_i e_p dt, |z| <= limit · max_i k_iI
+            top = 0.0
+            for r in range(9):
+                top = max(top, rule_gains[j][1][r])
+            bound = limit * top if math.isfinite(limit) else math.inf
+            integral[j] = _integrate(integral[j], scratch[j][16] * e_p, dt, bound, v, output_limit, limited)
+        elif flags[3] != 0:
             integral[j] = _integrate(integral[j], e_p, dt, limit, v, output_limit, limited)
     if flags[5] != 0:  # M̂(q) u_fb (at rest, no gravity) or RNEA(q, q̇, u_fb), through q_full = J q + o
         nb = len(parents)
@@ -493,7 +504,7 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
               "rule_gains": np.zeros((n, 3, 9)), "pid_gains": np.zeros((3, n)), "fgs_ranges": np.ones((4, n)),
               "fgs_scales": np.ones((2, n)), "fgs_tables": np.zeros((3, 7, 7))}
     if isinstance(fb, NoFeedback):
-        return arrays, {"feedback": "none"}, [FB_KINDS["none"], 0, 0], [fb.dt, math.inf, 0.0]
+        return arrays, {"feedback": "none"}, [FB_KINDS["none"], 0, 0, 0], [fb.dt, math.inf, 0.0]
     limit = getattr(fb, "output_limit", None)
     scalars = [fb.dt, fb.integral_limit, 0.0 if limit is None else float(limit)]
     if isinstance(fb, FNGS):
@@ -503,7 +514,7 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
         arrays.update(centers=_np(fb.centers), widths=_np(fb.widths), scales=_np(fb.scales),
                       rule_gains=_np(fb.rule_gains))
         options = {"feedback": "fngs", "membership": fb.membership, "use_table1": fb.use_table1,
-                   "min_width": fb.min_width}
+                   "min_width": fb.min_width, "integral": fb.integral, "kv_max": fb.kv_max}
         kind = FB_KINDS["fngs"]
     elif isinstance(fb, TunablePID):
         arrays["pid_gains"] = _np(fb.gains)
@@ -521,7 +532,8 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
                           "FuzzyGainPID, NoFeedback")
     options.update(integral_limit=fb.integral_limit, output_limit=limit)
     mode_flag = MEMBERSHIPS[fb.membership] if kind == 1 else (DEFUZZIFICATIONS[fb.defuzzification] if kind == 3 else 0)
-    return arrays, options, [kind, mode_flag, int(limit is not None)], scalars
+    incremental = int(kind == 1 and fb.integral == "incremental")
+    return arrays, options, [kind, mode_flag, int(limit is not None), incremental], scalars
 
 
 def _tree_arrays(nominal: RobotModel) -> dict:
@@ -589,7 +601,7 @@ def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[d
     fb_arrays, fb_options, fb_flags, scalars = _feedback_arrays(fb, n)
     if ff is not None and ff.dof != n:
         raise ExportError(f"FF-NN has {ff.dof} joints but the nominal model has {n}")
-    flags = ff_flags + [fb_flags[0], fb_flags[1], COUPLINGS[coupling], position_ff, fb_flags[2]]
+    flags = ff_flags + [fb_flags[0], fb_flags[1], COUPLINGS[coupling], position_ff, fb_flags[2], fb_flags[3]]
     arrays = {"flags": np.array(flags, dtype=np.int64), "scalars": np.array(scalars, dtype=np.float64),
               **ff_arrays, **fb_arrays, **_tree_arrays(tree)}
     description = {"kind": kind, "coupling": coupling, "position_feedforward": bool(position_ff),

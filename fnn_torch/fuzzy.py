@@ -15,9 +15,22 @@ One fuzzy neural network per joint, four layers (Fig. 4):
   big → PD, both big → P. Output ``u_FN = Σ_i μ̄_i f_i`` (eq. 26).
 
 The equivalent scheduled gains of eq. 30, ``K_p(t) = Σ μ̄_i k_ip``, ``K_i(t) = Σ μ̄_i k_iI``,
-``K_v(t) = Σ μ̄_i k_iv``, are reported in ``info`` with the nine normalised strengths, and
-``u_FN = K_p e_p + K_i ∫e_p + K_v e_v`` exactly. The integral has anti-windup (clamp and, with
-``output_limit``, conditional integration).
+``K_v(t) = Σ μ̄_i k_iv``, are reported in ``info`` with the nine normalised strengths. The integral
+term comes in two forms (``integral``):
+
+* ``"positional"`` (eq. 22 as printed): ``u_FN = K_p e_p + K_i(t) ∫e_p + K_v e_v``; the state is ∫e_p.
+* ``"incremental"``: ``u_FN = K_p e_p + z + K_v e_v`` with ``z = ∫ K_i(t) e_p dt``; the state is z.
+  The two agree while the gains are constant. In the positional form a scheduled K_i multiplies the
+  whole stored integral, so ``∂u/∂e_v`` holds ``∫e_p · ∂K_i/∂e_v``: a hidden derivative gain that a
+  large integral (a step's start-up, a friction hold) makes larger than every rule's k_v. The
+  incremental form keeps the scheduling's effect on the integral to one control period's worth,
+  ``T_c e_p ∂K_i/∂e_v`` (the classical bumpless gain-scheduled integrator).
+
+Each rule's derivative gain can be bounded, ``k_iv = k_v,max tanh(w² / k_v,max)`` (``kv_max``; ≈ w²
+below the bound, eq. 29), so K_v stays inside the sampled loop's stability region for any weights
+(:func:`fnn_torch.controllers.derivative_flip_limit`). The integral has anti-windup (clamp at
+``integral_limit`` rad s, for z at ``integral_limit · max_i k_iI``, and, with ``output_limit``,
+conditional integration).
 
 Rule index ``i = 3 i1 + i2`` with ``i1`` the e_p set and ``i2`` the e_v set, each ordered
 (NB, S, PB).
@@ -32,7 +45,7 @@ from torch import nn
 
 from .controllers import integrate_error
 
-__all__ = ["FNGS", "MEMBERSHIP_FUNCTIONS", "TABLE1_RULES", "rule_masks"]
+__all__ = ["FNGS", "MEMBERSHIP_FUNCTIONS", "TABLE1_RULES", "INTEGRAL_FORMS", "rule_masks"]
 
 SETS = ("NB", "S", "PB")
 
@@ -65,6 +78,9 @@ TABLE1_RULES = (
 )
 
 
+INTEGRAL_FORMS = ("positional", "incremental")
+
+
 def rule_masks(table=TABLE1_RULES) -> torch.Tensor:
     """(3, 9) float masks of the P, I and D terms per rule (rows: P, I, D)."""
     rules = [table[i1][i2] for i1 in range(3) for i2 in range(3)]
@@ -83,12 +99,21 @@ class FNGS(nn.Module):
     membership: "gaussian" (paper), "bell" or "triangular".
     use_table1: apply the Table 1 masks (False gives every rule a full PID).
     dt: control period (s), for the integral.
+    integral: "positional" (eq. 22, the default) or "incremental" (see the module docstring).
+    kv_max: bound on every rule's k_v (units of u per rad/s), None for none (k = w², eq. 29).
+    min_width: floor of the membership widths σ (scaled units): bounds how steeply a gain can change
+        with the errors, hence the derivative gain the scheduling itself adds.
     """
 
     def __init__(self, dof: int, *, error_scale=0.01, rate_scale=0.1, kp=1.0, ki=0.0, kv=0.0, centers=(-1.0, 0.0, 1.0),
                  width: float = 0.5, membership: str = "gaussian", use_table1: bool = True, dt: float = 2e-3,
-                 integral_limit: float = math.inf, output_limit: float | None = None, min_width: float = 1e-3):
+                 integral_limit: float = math.inf, output_limit: float | None = None, min_width: float = 1e-3,
+                 integral: str = "positional", kv_max: float | None = None):
         super().__init__()
+        if integral not in INTEGRAL_FORMS:
+            raise ValueError(f'unknown integral form "{integral}"; choose one of {", ".join(INTEGRAL_FORMS)}')
+        if kv_max is not None and not (isinstance(kv_max, (int, float)) and kv_max > 0 and math.isfinite(kv_max)):
+            raise ValueError(f"kv_max must be a positive number or None, got {kv_max!r}")
         if not (isinstance(dof, int) and dof >= 1):
             raise ValueError(f"dof must be a positive integer, got {dof!r}")
         if membership not in MEMBERSHIP_FUNCTIONS:
@@ -106,12 +131,17 @@ class FNGS(nn.Module):
             raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
         self.dof, self.dt, self.membership, self.use_table1 = dof, float(dt), membership, bool(use_table1)
         self.integral_limit, self.output_limit, self.min_width = float(integral_limit), output_limit, float(min_width)
+        self.integral, self.kv_max = integral, None if kv_max is None else float(kv_max)
         c = torch.as_tensor(centers, dtype=torch.float64)
         if c.shape != (3,):
             raise ValueError(f"centers must be three values (NB, S, PB), got shape {tuple(c.shape)}")
         self.centers = nn.Parameter(c.expand(dof, 2, 3).clone())  # (n, input, set)
         self.width_weight = nn.Parameter(torch.full((dof, 2, 3), math.sqrt(width - min_width), dtype=torch.float64))
         gains = [self._gain(g, dof, name) for g, name in ((kp, "kp"), (ki, "ki"), (kv, "kv"))]
+        if self.kv_max is not None:  # the weight whose bounded gain kv_max tanh(w²/kv_max) is the initial k_v
+            if not bool(torch.all(gains[2] < self.kv_max)):
+                raise ValueError(f"initial kv must be < kv_max = {self.kv_max:g}, got {gains[2].max().item():g}")
+            gains[2] = self.kv_max * torch.atanh(gains[2] / self.kv_max)
         self.gain_weight = nn.Parameter(torch.stack([g.sqrt() for g in gains], 1))  # (n, 3, 9): w, k = w²
         self.register_buffer("scales", torch.stack([self._positive(error_scale, dof, "error_scale"),
                                                     self._positive(rate_scale, dof, "rate_scale")], -1))  # (n, 2)
@@ -141,7 +171,8 @@ class FNGS(nn.Module):
 
     def model_args(self) -> dict:
         return {"dof": self.dof, "membership": self.membership, "use_table1": self.use_table1, "dt": self.dt,
-                "integral_limit": self.integral_limit, "output_limit": self.output_limit, "min_width": self.min_width}
+                "integral_limit": self.integral_limit, "output_limit": self.output_limit, "min_width": self.min_width,
+                "integral": self.integral, "kv_max": self.kv_max}
 
     # -- the network ---------------------------------------------------------------------------
     @property
@@ -151,8 +182,12 @@ class FNGS(nn.Module):
 
     @property
     def rule_gains(self) -> torch.Tensor:
-        """k = w² masked by Table 1, (n, 3, 9): rows k_p, k_I, k_v of every rule (eq. 29)."""
-        return self.gain_weight * self.gain_weight * self.masks
+        """k = w² masked by Table 1, (n, 3, 9): rows k_p, k_I, k_v of every rule (eq. 29); with ``kv_max`` the
+        k_v row is ``kv_max tanh(w² / kv_max)``."""
+        k = self.gain_weight * self.gain_weight
+        if self.kv_max is not None:
+            k = torch.cat([k[:, :2], self.kv_max * torch.tanh(k[:, 2:] / self.kv_max)], 1)
+        return k * self.masks
 
     def log_memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:
         """Layer B in log form: log A(x) for both inputs and the three sets, (..., n, 2, 3)."""
@@ -193,13 +228,22 @@ class FNGS(nn.Module):
         """Layer D: u_FN (..., n), the new state and info, from the errors directly."""
         integral = state["integral"]
         Kp, Ki, Kv, mu_bar = self.scheduled_gains(e_p, e_v)
-        u = torch.addcmul(torch.addcmul(Kp * e_p, Ki, integral), Kv, e_v)  # = Σ μ̄_i f_i, eq. 26
+        if self.integral == "positional":
+            u = torch.addcmul(torch.addcmul(Kp * e_p, Ki, integral), Kv, e_v)  # = Σ μ̄_i f_i, eq. 26
+        else:  # z = ∫ K_i e_p dt already carries the integral gain
+            u = torch.addcmul(Kp * e_p + integral, Kv, e_v)
         high = low = None
         if self.output_limit is not None:
             high, low = u >= self.output_limit, u <= -self.output_limit
             u = torch.clamp(u, -self.output_limit, self.output_limit)
-        state = {"integral": integrate_error(integral, e_p, self.dt, self.integral_limit, high, low)}
-        return u, state, {"Kp": Kp, "Ki": Ki, "Kv": Kv, "strengths": mu_bar.flatten(-2)}
+        if self.integral == "positional":
+            integral = integrate_error(integral, e_p, self.dt, self.integral_limit, high, low)
+        else:
+            integral = integrate_error(integral, Ki * e_p, self.dt, math.inf, high, low)
+            if math.isfinite(self.integral_limit):  # |z| ≤ integral_limit · max_i k_iI: the positional clamp's reach
+                bound = self.integral_limit * self.rule_gains[:, 1].amax(-1).to(integral.dtype)  # (n,)
+                integral = torch.maximum(torch.minimum(integral, bound), -bound)
+        return u, {"integral": integral}, {"Kp": Kp, "Ki": Ki, "Kv": Kv, "strengths": mu_bar.flatten(-2)}
 
     def forward(self, state, ref, meas):
         (q_d, qd_d, _), (q, qd) = ref, meas

@@ -20,14 +20,15 @@ import math
 import torch
 
 __all__ = ["tracking_metrics", "step_metrics", "effort_metrics", "coupling_index", "reversal_error", "phase_lag",
-           "METRIC_UNITS", "summarize"]
+           "nyquist_energy", "METRIC_UNITS", "summarize", "NYQUIST_BAND"]
 
 METRIC_UNITS = {
     "rmse": "rad", "max_abs_error": "rad", "iae": "rad s", "ise": "rad² s", "itae": "rad s²",
     "overshoot": "%", "rise_time": "s", "settling_time": "s", "steady_state_error": "rad",
     "effort": "u² s", "peak_u": "u", "saturation_fraction": "-", "coupling_index": "-",
-    "reversal_rmse": "rad", "reversal_max_error": "rad", "lag": "s",
+    "reversal_rmse": "rad", "reversal_max_error": "rad", "lag": "s", "nyquist_energy": "-",
 }
+NYQUIST_BAND = 0.75  # nyquist_energy: the band above this fraction of the Nyquist frequency
 
 
 def _dt(t: torch.Tensor) -> float:
@@ -56,6 +57,28 @@ def effort_metrics(t: torch.Tensor, u: torch.Tensor, tau: torch.Tensor | None = 
         lim = torch.as_tensor(limit, dtype=tau.dtype, device=tau.device)
         out["saturation_fraction"] = (tau.abs() >= lim * (1 - 1e-6)).to(tau.dtype).mean(0)
     return out
+
+
+def nyquist_energy(u: torch.Tensor, band: float = NYQUIST_BAND) -> torch.Tensor:
+    """The fraction of the variance of ``u`` (T, ..., n) at frequencies above ``band`` × Nyquist, (..., n).
+
+    Sampled-loop chatter (a closed-loop eigenvalue near or below -1: the command flips sign every
+    control period) puts its energy at the Nyquist frequency; a smooth or stepped command has almost
+    none there (a step's spectrum falls as 1/f²). 0 for a constant u.
+    """
+    x = u - u.mean(0, keepdim=True)
+    power = torch.fft.rfft(x, dim=0).abs().pow(2)  # (F, ..., n), one-sided
+    T, F = u.shape[0], power.shape[0]
+    twice = torch.full((F,), 2.0, dtype=u.dtype, device=u.device)  # a one-sided bin holds its mirror's power too,
+    twice[0] = 1.0                                                  # except DC and (even T) the Nyquist bin itself
+    if T % 2 == 0:
+        twice[-1] = 1.0
+    power = power * twice.reshape(-1, *([1] * (u.dim() - 1)))
+    freq = torch.arange(F, device=u.device) / max(T, 1)  # cycles per sample, Nyquist 0.5
+    high = (freq >= 0.5 * band).reshape(-1, *([1] * (u.dim() - 1)))
+    total = power[1:].sum(0)
+    return torch.where(total > 0, (power * high).sum(0) / total.clamp_min(torch.finfo(u.dtype).tiny),
+                       torch.zeros_like(total))
 
 
 def step_metrics(t: torch.Tensor, y: torch.Tensor, reference: torch.Tensor, settle_band: float = 0.02,

@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import torch
 from torch import nn
 
 from . import dynamics
-from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID
+from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID, derivative_flip_limit
 from .ffnn import FFNN, FFNN_ACTIVATIONS
-from .fuzzy import FNGS, MEMBERSHIP_FUNCTIONS
+from .fuzzy import FNGS, INTEGRAL_FORMS, MEMBERSHIP_FUNCTIONS
 from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
 from .plant import Plant
 from .proposed import FNNController, NoFeedback
@@ -79,6 +79,12 @@ class FNGSSection:
     use_table1: bool = boolean()
     integral_limit: float = positive()
     gains: RuleGainsByMode
+    # added after runs were saved without them: the defaults are what those runs had
+    integral: str = one_of(INTEGRAL_FORMS, default="positional")
+    min_width: float = positive(default=1e-3)
+    kv_max: Optional[Any] = rule(lambda v: v == "auto" or (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                           and v > 0), "auto or a number > 0", optional=True,
+                                 default=None)
 
 
 @dataclass
@@ -179,11 +185,28 @@ def _proposed(feedforward, feedback, nominal: RobotModel, plant: Plant, decoupli
                          nominal_bias=nominal_bias and torque)
 
 
+KV_MAX_MARGIN = 0.5  # fngs.kv_max: auto = this fraction of the sampled loop's derivative flip limit
+
+
+def fngs_kv_max(value, nominal: RobotModel, plant: Plant, control_dt: float) -> float | None:
+    """``fngs.kv_max`` resolved: a number as given, None, or for "auto" :data:`KV_MAX_MARGIN` times
+    :func:`~fnn_torch.controllers.derivative_flip_limit` of the nominal model and the plant's servo loop
+    (what the controller's designer knows; never the true plant's randomized inertia)."""
+    if value != "auto":
+        return None if value is None else float(value)
+    return KV_MAX_MARGIN * derivative_flip_limit(nominal, plant.mode, control_dt, servo=plant.servo)
+
+
 def _fnn(section, nominal, plant, control_dt, ffnn):
     s, g = section["fngs"], section["fngs"]["gains"][plant.mode]
+    kv_max = fngs_kv_max(s["kv_max"], nominal, plant, control_dt)
+    if kv_max is not None and g["kv"] >= kv_max:
+        raise ConfigError(f"config key controller.fngs.gains.{plant.mode}.kv is {g['kv']}; allowed: below "
+                          f"fngs.kv_max = {kv_max:.4g} (the sampled loop's bound)")
     fngs = FNGS(nominal.dof, error_scale=s["error_scale"], rate_scale=s["rate_scale"], kp=g["kp"], ki=g["ki"],
                 kv=g["kv"], centers=s["centers"], width=s["width"], membership=s["membership"],
-                use_table1=s["use_table1"], dt=control_dt, integral_limit=s["integral_limit"])
+                use_table1=s["use_table1"], dt=control_dt, integral_limit=s["integral_limit"],
+                integral=s["integral"], kv_max=kv_max, min_width=s["min_width"])
     return _proposed(ffnn, fngs, nominal, plant, section["decoupling"], section["nominal_bias"]), fngs
 
 

@@ -34,7 +34,7 @@ from .reference import Reference
 
 __all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
            "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling",
-           "estimate_step_memory", "choose_checkpoint_every"]
+           "estimate_step_memory", "choose_checkpoint_every", "step_jacobian", "spectral_radii"]
 
 
 class SimulationError(FloatingPointError):
@@ -194,6 +194,75 @@ def _cat(records: list[Record]) -> Record:
         out.append(torch.cat(chunks))
         chunks.clear()
     return Record(*out[:6], dict(zip(keys, out[6:])))
+
+
+# ---------------------------------------------------------------------------------------------
+# The one-step map's Jacobian (sampled-loop stability, gradient growth)
+# ---------------------------------------------------------------------------------------------
+def _flat_state(state: LoopState) -> tuple[torch.Tensor, list[str]]:
+    keys = sorted(state.controller)
+    parts = [state.q, state.qd, *(state.controller[k] for k in keys)]
+    return torch.cat(parts, -1), keys  # (B, d): d = 2n + the controller's state
+
+
+def step_jacobian(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
+                  integrator: str = "rk4", friction=None) -> torch.Tensor:
+    """∂x_{k+1}/∂x_k (B, d, d) of one :func:`control_step`, x = (q, q̇, controller state) (B, d).
+
+    The closed loop sampled at the control period is x_{k+1} = Φ(x_k): its Jacobian's spectral radius
+    ρ tells whether a perturbation grows from one control instant to the next (ρ > 1), and a real
+    eigenvalue below -1 is a flip (Nyquist-frequency) instability, the chatter that a too-coarse
+    integrator or a too-high sampled derivative gain produces. The BPTT gradient over a window of K
+    steps is a product of K such Jacobians. Batch elements are independent: row i of every element's
+    Jacobian comes from one backward pass. The backlash encoder state, if any, is held fixed.
+    """
+    x, keys = _flat_state(state)
+    n, B = state.q.shape[-1], x.shape[0]
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        sizes = [n, n] + [state.controller[k].shape[-1] for k in keys]
+        parts = torch.split(x, sizes, -1)
+        start = LoopState(parts[0], parts[1], dict(zip(keys, parts[2:])), state.encoder)
+        new, _ = control_step(plant, controller, start, inputs, timing, integrator, friction)
+        y, _ = _flat_state(new)
+        rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=i < y.shape[-1] - 1, allow_unused=True)[0]
+                for i in range(y.shape[-1])]
+    rows = [torch.zeros(B, x.shape[-1], dtype=x.dtype, device=x.device) if r is None else r for r in rows]
+    return torch.stack(rows, 1)  # (B, d, d)
+
+
+def spectral_radii(plant: Plant, controller, reference: Reference, *, dt: float, control_dt: float | None = None,
+                   integrator: str = "rk4", every: int = 10, q0: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The one-step Jacobian along a closed-loop run, every ``every`` control steps.
+
+    Returns ``{"t": (K,), "radius": (K, B), "min_real": (K, B)}``: the spectral radius of
+    :func:`step_jacobian` and its most negative real eigenvalue part (< -1: a flip instability) at the
+    sampled control instants. The run itself is the same loop as :func:`simulate` (no noise, no disturbance).
+    """
+    if not (isinstance(every, int) and every >= 1):
+        raise ValueError(f"every must be a positive integer number of control steps, got {every!r}")
+    get_integrator(integrator)
+    T, B, n = reference.q.shape
+    timing = Timing(dt, reference.dt if control_dt is None else control_dt)
+    friction = plant.friction_params()
+    q = reference.q[0] if q0 is None else q0
+    state = LoopState(q, reference.qd[0], controller.init_state((B,), dtype=q.dtype, device=q.device),
+                      q if plant.backlash > 0 else None)
+    times, radius, min_real = [], [], []
+    with torch.no_grad():
+        for k in range(T):
+            inputs = StepInputs(tuple(r[k] for r in (reference.q, reference.qd, reference.qdd)))
+            if k % every == 0:
+                eig = torch.linalg.eigvals(step_jacobian(plant, controller, state, inputs, timing, integrator,
+                                                         friction))  # (B, d)
+                times.append(float(reference.t[k]))
+                radius.append(eig.abs().amax(-1))
+                min_real.append(torch.where(eig.imag.abs() < 1e-12, eig.real, torch.full_like(eig.real, math.inf))
+                                .amin(-1))
+            state, _ = control_step(plant, controller, state, inputs, timing, integrator, friction)
+            state = _detach(state)
+    return {"t": torch.tensor(times, dtype=torch.float64), "radius": torch.stack(radius),
+            "min_real": torch.stack(min_real)}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -206,8 +206,11 @@ def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
                               "(did the run stop before saving it?)")
     if not missing:
         main, trainable = exp.build_controller(name, config["controller"], ffnn)
-        if trainable is not None:
-            trainable.load_state_dict(trained.state_dict())
+        if trainable is main:
+            main = trained
+        elif trainable is not None:  # the checkpoint's own module (its model_args: integral form, bounds, dt)
+            slot = next(attr for attr, child in main.named_children() if child is trainable)
+            setattr(main, slot, trained)
     pid = main if spec.is_pid_baseline else module("pid", "pid")
     fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
     return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)

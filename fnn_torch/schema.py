@@ -46,14 +46,18 @@ def _int(x) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def rule(ok: Callable[[Any], bool], allowed: str, optional: bool = False):
-    """A required field (no default: the YAML gives every value) with a value rule; ``None`` passes if optional."""
+def rule(ok: Callable[[Any], bool], allowed: str, optional: bool = False, default: Any = MISSING):
+    """A required field (no default: the YAML gives every value) with a value rule; ``None`` passes if optional.
+
+    ``default`` only for a key added after runs were saved without it: the value that reproduces what those
+    runs did (their configs still validate; the YAML gives the value new runs use).
+    """
     test = (lambda v: v is None or ok(v)) if optional else ok
-    return field(default=MISSING, metadata={"rule": Rule(test, allowed + (" or null" if optional else ""))})
+    return field(default=default, metadata={"rule": Rule(test, allowed + (" or null" if optional else ""))})
 
 
-def positive(optional: bool = False):
-    return rule(lambda v: _real(v) and v > 0 and math.isfinite(v), "a finite number > 0", optional)
+def positive(optional: bool = False, default: Any = MISSING):
+    return rule(lambda v: _real(v) and v > 0 and math.isfinite(v), "a finite number > 0", optional, default)
 
 
 def non_negative(optional: bool = False):
@@ -72,14 +76,14 @@ def _yaml(x) -> str:
     return {True: "true", False: "false", None: "null"}.get(x, str(x)) if isinstance(x, (bool, type(None))) else str(x)
 
 
-def one_of(choices, optional: bool = False):
+def one_of(choices, optional: bool = False, default: Any = MISSING):
     names = tuple(choices)
     return rule(lambda v: any(v == c and type(v) is type(c) for c in names), "one of " + ", ".join(map(_yaml, names)),
-                optional)
+                optional, default)
 
 
-def boolean():
-    return rule(lambda v: isinstance(v, bool), "true or false")
+def boolean(default: Any = MISSING):
+    return rule(lambda v: isinstance(v, bool), "true or false", default=default)
 
 
 def seed_range():

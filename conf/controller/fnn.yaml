@@ -13,7 +13,10 @@ fngs:
   width: 0.6            # Gaussian sigma in scaled units
   membership: gaussian  # gaussian, bell or triangular
   use_table1: true      # Table 1 rule masks (PID centre, PD edges, P corners)
-  integral_limit: 1.0   # rad s, anti-windup clamp of the integral of e_p
+  integral_limit: 1.0   # rad s, anti-windup clamp of the integral of e_p (incremental: of z, at this x max rule k_I)
+  integral: incremental # incremental: z = int K_i e_p dt (no hidden derivative gain); positional: K_i int e_p (eq. 22)
+  kv_max: auto          # bound on every rule's k_v (s servo, 1/s torque); auto: half the 2 ms ZOH loop's flip limit; null: none
+  min_width: 0.25       # floor of the membership widths (scaled units): bounds how fast a gain can change with e
   gains:                # initial k = w^2 of every rule, per plant mode
     servo: {kp: 2.0, ki: 10.0, kv: 0.1}         # u_FN in rad: (rad/rad, 1/s, s)
     torque: {kp: 400.0, ki: 400.0, kv: 40.0}    # u_FN in rad/s^2 (scaled by M_hat): (1/s^2, 1/s^3, 1/s)

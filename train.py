@@ -101,7 +101,8 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
                 return float("nan")
 
             # -- the PID baseline, tuned with the same optimizer, loss and budget
-            pid = build_pid(config["baselines"]["pid"], exp.nominal, exp.plant.mode, exp.control_dt)
+            pid = build_pid(config["baselines"]["pid"], exp.nominal, exp.plant.mode, exp.control_dt,
+                            servo=exp.plant.servo)
             if tune_baseline and not train_closed_loop(exp, run, writer, progress, "pid", "pid", pid, pid,
                                                        trainer["pid"], plan, val_ref, rollout, seed_offset=50_000,
                                                        epochs_before=plan.main):

@@ -25,7 +25,7 @@ from . import dynamics
 from .robot import RobotModel
 
 __all__ = ["Controller", "PID", "TunablePID", "ComputedTorque", "ModelReferencedGS", "TorqueToServo", "integrate_error",
-           "derivative_flip_limit"]
+           "derivative_flip_limit", "bounded", "bounded_inverse"]
 
 
 def _as_gain(value, dof: int | None, name: str) -> torch.Tensor:
@@ -89,6 +89,26 @@ def derivative_flip_limit(nominal: RobotModel, mode: str, control_dt: float, ser
         lam = torch.linalg.eigvalsh(s[:, None] * torch.linalg.inv(M) * s[None, :]).amax()  # eig(M⁻¹D), symmetrised
     phi = math.exp(-float(lam) * control_dt)
     return servo.kv / servo.kp * (1.0 + phi) / (1.0 - phi)
+
+
+def _check_bound(value, name: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"{name} must be a positive number or None, got {value!r}")
+    return float(value)
+
+
+def bounded(k: torch.Tensor, bound: float) -> torch.Tensor:
+    """``bound · tanh(k / bound)``: ≈ k well below the bound, never above it, smooth (a learnable gain's cap)."""
+    return bound * torch.tanh(k / bound)
+
+
+def bounded_inverse(k: torch.Tensor, bound: float, name: str) -> torch.Tensor:
+    """The k' with ``bounded(k', bound) = k`` (an initial gain below the bound)."""
+    if not bool(torch.all(k < bound)):
+        raise ValueError(f"initial {name} must be < {name}_max = {bound:g}, got {float(k.max()):g}")
+    return bound * torch.atanh(k / bound)
 
 
 class Controller:
@@ -165,23 +185,29 @@ class TunablePID(nn.Module):
     """
 
     def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float = 2e-3, feedforward: str = "none",
-                 integral_limit: float = math.inf, output_limit: float | None = None):
+                 integral_limit: float = math.inf, output_limit: float | None = None, kd_max: float | None = None):
         super().__init__()
         ref = PID(kp, ki, kd, dof=dof, dt=dt, feedforward=feedforward, integral_limit=integral_limit,
                   output_limit=output_limit)
         self.dof, self.dt, self.feedforward = ref.dof, ref.dt, ref.feedforward
         self.integral_limit, self.output_limit = ref.integral_limit, ref.output_limit
+        self.kd_max = _check_bound(kd_max, "kd_max")
         gains = torch.stack([ref.kp, ref.ki, ref.kd]).to(torch.float64)  # (3, n)
+        if self.kd_max is not None:
+            gains[2] = bounded_inverse(gains[2], self.kd_max, "kd")
         self.gain_weight = nn.Parameter(gains.sqrt().clone())
 
     def model_args(self) -> dict:
         return {"dof": self.dof, "dt": self.dt, "feedforward": self.feedforward, "integral_limit": self.integral_limit,
-                "output_limit": self.output_limit}
+                "output_limit": self.output_limit, "kd_max": self.kd_max}
 
     @property
     def gains(self) -> torch.Tensor:
-        """(3, n): rows k_p, k_i, k_d = w²."""
-        return self.gain_weight * self.gain_weight
+        """(3, n): rows k_p, k_i, k_d = w²; with ``kd_max`` k_d = kd_max tanh(w² / kd_max) (the sampled loop's bound)."""
+        k = self.gain_weight * self.gain_weight
+        if self.kd_max is not None:
+            k = torch.cat([k[:2], bounded(k[2:], self.kd_max)])
+        return k
 
     def init_state(self, batch_shape=(), dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
         return {"integral": torch.zeros(*batch_shape, self.dof, dtype=dtype, device=device)}

@@ -43,7 +43,7 @@ import math
 import torch
 from torch import nn
 
-from .controllers import integrate_error
+from .controllers import bounded, bounded_inverse, integrate_error
 
 __all__ = ["FNGS", "MEMBERSHIP_FUNCTIONS", "TABLE1_RULES", "INTEGRAL_FORMS", "rule_masks"]
 
@@ -139,9 +139,7 @@ class FNGS(nn.Module):
         self.width_weight = nn.Parameter(torch.full((dof, 2, 3), math.sqrt(width - min_width), dtype=torch.float64))
         gains = [self._gain(g, dof, name) for g, name in ((kp, "kp"), (ki, "ki"), (kv, "kv"))]
         if self.kv_max is not None:  # the weight whose bounded gain kv_max tanh(w²/kv_max) is the initial k_v
-            if not bool(torch.all(gains[2] < self.kv_max)):
-                raise ValueError(f"initial kv must be < kv_max = {self.kv_max:g}, got {gains[2].max().item():g}")
-            gains[2] = self.kv_max * torch.atanh(gains[2] / self.kv_max)
+            gains[2] = bounded_inverse(gains[2], self.kv_max, "kv")
         self.gain_weight = nn.Parameter(torch.stack([g.sqrt() for g in gains], 1))  # (n, 3, 9): w, k = w²
         self.register_buffer("scales", torch.stack([self._positive(error_scale, dof, "error_scale"),
                                                     self._positive(rate_scale, dof, "rate_scale")], -1))  # (n, 2)
@@ -186,7 +184,7 @@ class FNGS(nn.Module):
         k_v row is ``kv_max tanh(w² / kv_max)``."""
         k = self.gain_weight * self.gain_weight
         if self.kv_max is not None:
-            k = torch.cat([k[:, :2], self.kv_max * torch.tanh(k[:, 2:] / self.kv_max)], 1)
+            k = torch.cat([k[:, :2], bounded(k[:, 2:], self.kv_max)], 1)
         return k * self.masks
 
     def log_memberships(self, e_p: torch.Tensor, e_v: torch.Tensor) -> torch.Tensor:

@@ -60,7 +60,7 @@ import torch
 from torch import nn
 
 from . import dynamics
-from .controllers import PID, _check_dt, _pid_law
+from .controllers import PID, _check_bound, _check_dt, _pid_law, bounded, bounded_inverse
 from .robot import RobotModel
 
 __all__ = ["FuzzyGainPID", "build_fgs_pid", "KP_RULES", "KD_RULES", "ALPHA_RULES", "DEFUZZIFICATIONS", "SETS"]
@@ -158,7 +158,7 @@ class FuzzyGainPID(nn.Module):
 
     def __init__(self, kp=(1.0, 2.0), kd=(0.1, 0.2), *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float = 2e-3,
                  feedforward: str = "none", integral_limit: float = math.inf, output_limit: float | None = None,
-                 defuzzification: str = "singleton"):
+                 defuzzification: str = "singleton", kd_max: float | None = None):
         super().__init__()
         if not (isinstance(dof, int) and not isinstance(dof, bool) and dof >= 1):
             raise ValueError(f"dof must be a positive integer, got {dof!r}")
@@ -173,8 +173,11 @@ class FuzzyGainPID(nn.Module):
             raise ValueError(f"output_limit must be > 0 or None, got {output_limit}")
         self.dof, self.dt, self.feedforward, self.defuzzification = dof, _check_dt(dt), feedforward, defuzzification
         self.integral_limit, self.output_limit = float(integral_limit), output_limit
+        self.kd_max = _check_bound(kd_max, "kd_max")
         kp_min, kp_max = _range(kp, dof, "kp", 0.0)
         kd_min, kd_max = _range(kd, dof, "kd", MIN_POSITIVE)
+        if self.kd_max is not None:  # the unbounded range whose bounded image is the given one
+            kd_min, kd_max = (bounded_inverse(k, self.kd_max, "kd") for k in (kd_min, kd_max))
         scales = []
         for value, name in ((error_scale, "error_scale"), (rate_scale, "rate_scale")):
             s = _per_joint(value, dof, name)
@@ -192,15 +195,19 @@ class FuzzyGainPID(nn.Module):
 
     def model_args(self) -> dict:
         return {"dof": self.dof, "dt": self.dt, "feedforward": self.feedforward, "integral_limit": self.integral_limit,
-                "output_limit": self.output_limit, "defuzzification": self.defuzzification}
+                "output_limit": self.output_limit, "defuzzification": self.defuzzification, "kd_max": self.kd_max}
 
     # -- parameters --------------------------------------------------------------------------------
     @property
     def ranges(self) -> torch.Tensor:
-        """(4, n): rows K_p,min, K_p,max, K_d,min, K_d,max (K_p,max ≥ K_p,min and K_d,max ≥ K_d,min by construction)."""
+        """(4, n): rows K_p,min, K_p,max, K_d,min, K_d,max (K_p,max ≥ K_p,min and K_d,max ≥ K_d,min by construction;
+        with ``kd_max`` both K_d rows pass through the monotonic bound ``kd_max tanh(k / kd_max)``)."""
         w2 = self.gain_weight * self.gain_weight
         kp_min, kd_min = w2[0], w2[2] + MIN_POSITIVE
-        return torch.stack([kp_min, kp_min + w2[1], kd_min, kd_min + w2[3]])
+        kd = torch.stack([kd_min, kd_min + w2[3]])
+        if self.kd_max is not None:
+            kd = bounded(kd, self.kd_max)
+        return torch.cat([torch.stack([kp_min, kp_min + w2[1]]), kd])
 
     @property
     def scales(self) -> torch.Tensor:
@@ -255,7 +262,7 @@ class FuzzyGainPID(nn.Module):
 
 
 def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
-                  feedback_only: bool = False) -> FuzzyGainPID:
+                  feedback_only: bool = False, kd_max: float | None = None) -> FuzzyGainPID:
     """The fuzzy gain-scheduled PID of a ``controller`` config section (conf/controller/fgs_pid.yaml).
 
     As :func:`fnn_torch.registry.build_pid`: torque-mode gain ranges are per unit inertia and
@@ -271,4 +278,5 @@ def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
               for k in ("kp", "kd"))
     return FuzzyGainPID(kp, kd, error_scale=section["error_scale"], rate_scale=section["rate_scale"], dof=nominal.dof,
                         dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
-                        integral_limit=section["integral_limit"], defuzzification=section["defuzzification"])
+                        integral_limit=section["integral_limit"], defuzzification=section["defuzzification"],
+                        kd_max=kd_max)

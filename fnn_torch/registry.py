@@ -34,6 +34,11 @@ __all__ = ["ControllerSpec", "CONTROLLERS", "controller_spec", "build_ffnn", "bu
 
 
 # -- config sections --------------------------------------------------------------------------------
+def _bound_rule(what: str):
+    return rule(lambda v: v == "auto" or (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0),
+                f"auto or a number > 0 ({what})", optional=True, default=None)
+
+
 @dataclass
 class FFNNSection:
     hidden: int = at_least(1)
@@ -82,9 +87,7 @@ class FNGSSection:
     # added after runs were saved without them: the defaults are what those runs had
     integral: str = one_of(INTEGRAL_FORMS, default="positional")
     min_width: float = positive(default=1e-3)
-    kv_max: Optional[Any] = rule(lambda v: v == "auto" or (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                           and v > 0), "auto or a number > 0", optional=True,
-                                 default=None)
+    kv_max: Optional[Any] = _bound_rule("the cap of every rule's k_v")
 
 
 @dataclass
@@ -97,10 +100,12 @@ class FNNSection:
 
 
 @dataclass
+@dataclass
 class PIDSection:
     name: str
     gains: PIDGainsByMode
     integral_limit: float = positive()
+    kd_max: Optional[Any] = _bound_rule("the cap of k_d")  # added later: runs saved without it had none
 
 
 @dataclass
@@ -110,6 +115,7 @@ class FFNNPIDSection:
     gains: PIDGainsByMode
     integral_limit: float = positive()
     decoupling: bool = boolean()
+    kd_max: Optional[Any] = _bound_rule("the cap of k_d")  # added later: runs saved without it had none
 
 
 @dataclass
@@ -134,6 +140,7 @@ class FGSPIDSection:
     rate_scale: float = positive()
     defuzzification: str = one_of(DEFUZZIFICATIONS)
     integral_limit: float = positive()
+    kd_max: Optional[Any] = _bound_rule("the cap of K_d")  # added later: runs saved without it had none
 
 
 @dataclass
@@ -161,15 +168,18 @@ def build_ffnn(section: dict, dof: int, input_scale=None, output_scale=None, see
                 input_scale=input_scale, output_scale=output_scale, seed=seed, bias=section["bias"])
 
 
-def build_pid(section: dict, nominal: RobotModel, mode: str, dt: float, feedback_only: bool = False) -> TunablePID:
-    """Tunable PID; torque-mode gains per unit inertia (× M̂_ii(0)) unless it feeds M̂(q)."""
+def build_pid(section: dict, nominal: RobotModel, mode: str, dt: float, feedback_only: bool = False,
+              servo=None) -> TunablePID:
+    """Tunable PID; torque-mode gains per unit inertia (× M̂_ii(0)) unless it feeds M̂(q). ``servo``: the plant's
+    servo loop, for ``kd_max: auto`` in servo mode (:func:`derivative_bound`)."""
     g = section["gains"][mode]
     gains = [torch.as_tensor(float(g[k]), dtype=torch.float64).expand(nominal.dof) for k in ("kp", "ki", "kd")]
     if mode == "torque" and not feedback_only:
         inertia = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).diagonal().detach()
         gains = [k * inertia.to(torch.float64) for k in gains]
+    kd_max = derivative_bound(section.get("kd_max"), nominal, mode, dt, servo, per_inertia=not feedback_only)
     return TunablePID(*gains, dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
-                      integral_limit=section["integral_limit"])
+                      integral_limit=section["integral_limit"], kd_max=kd_max)
 
 
 def pid_feedback(pid: TunablePID) -> TunablePID:
@@ -185,21 +195,28 @@ def _proposed(feedforward, feedback, nominal: RobotModel, plant: Plant, decoupli
                          nominal_bias=nominal_bias and torque)
 
 
-KV_MAX_MARGIN = 0.5  # fngs.kv_max: auto = this fraction of the sampled loop's derivative flip limit
+DERIVATIVE_MARGIN = 0.5  # kv_max / kd_max: auto = this fraction (a 6 dB gain margin) of the sampled loop's flip limit
 
 
-def fngs_kv_max(value, nominal: RobotModel, plant: Plant, control_dt: float) -> float | None:
-    """``fngs.kv_max`` resolved: a number as given, None, or for "auto" :data:`KV_MAX_MARGIN` times
-    :func:`~fnn_torch.controllers.derivative_flip_limit` of the nominal model and the plant's servo loop
-    (what the controller's designer knows; never the true plant's randomized inertia)."""
+def derivative_bound(value, nominal: RobotModel, mode: str, control_dt: float, servo=None,
+                     per_inertia: bool = False) -> float | None:
+    """A ``kv_max`` / ``kd_max`` config value resolved: a number as given, None, or for "auto"
+    :data:`DERIVATIVE_MARGIN` times :func:`~fnn_torch.controllers.derivative_flip_limit` of the nominal
+    model and the servo loop (what the controller's designer knows, never the randomized true plant).
+    ``per_inertia``: a torque-mode gain in N m s/rad (not multiplied by M̂(q)): the limit times the
+    smallest joint inertia 1/(M̂⁻¹(0))_ii."""
     if value != "auto":
         return None if value is None else float(value)
-    return KV_MAX_MARGIN * derivative_flip_limit(nominal, plant.mode, control_dt, servo=plant.servo)
+    limit = derivative_flip_limit(nominal, mode, control_dt, servo=servo)
+    if mode == "torque" and per_inertia:
+        M = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).detach()
+        limit *= float((1.0 / torch.linalg.inv(M).diagonal()).min())
+    return DERIVATIVE_MARGIN * limit
 
 
 def _fnn(section, nominal, plant, control_dt, ffnn):
     s, g = section["fngs"], section["fngs"]["gains"][plant.mode]
-    kv_max = fngs_kv_max(s["kv_max"], nominal, plant, control_dt)
+    kv_max = derivative_bound(s["kv_max"], nominal, plant.mode, control_dt, plant.servo)
     if kv_max is not None and g["kv"] >= kv_max:
         raise ConfigError(f"config key controller.fngs.gains.{plant.mode}.kv is {g['kv']}; allowed: below "
                           f"fngs.kv_max = {kv_max:.4g} (the sampled loop's bound)")
@@ -211,12 +228,12 @@ def _fnn(section, nominal, plant, control_dt, ffnn):
 
 
 def _ffnn_pid(section, nominal, plant, control_dt, ffnn):
-    pid = build_pid(section, nominal, plant.mode, control_dt, feedback_only=section["decoupling"])
+    pid = build_pid(section, nominal, plant.mode, control_dt, feedback_only=section["decoupling"], servo=plant.servo)
     return _proposed(ffnn, pid, nominal, plant, section["decoupling"]), pid
 
 
 def _pid(section, nominal, plant, control_dt, ffnn):
-    pid = build_pid(section, nominal, plant.mode, control_dt)
+    pid = build_pid(section, nominal, plant.mode, control_dt, servo=plant.servo)
     return pid, pid
 
 
@@ -225,7 +242,8 @@ def _fgs_pid(section, nominal, plant, control_dt, ffnn):
         if g["kp_max"] < g["kp_min"] or g["kd_max"] < g["kd_min"]:
             raise ConfigError(f"config section {section['name']}.gains.{mode}: kp_max must be >= kp_min and kd_max "
                               f">= kd_min, got {g}")
-    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt)
+    kd_max = derivative_bound(section["kd_max"], nominal, plant.mode, control_dt, plant.servo, per_inertia=True)
+    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt, kd_max=kd_max)
     return ctrl, ctrl
 
 

@@ -66,9 +66,9 @@ MODEL_ARGS: dict[str, dict[str, tuple[str, ...]]] = {
              "integral_limit": ("number",), "output_limit": ("number", "None"), "min_width": ("number",),
              "integral": ("string",), "kv_max": ("number", "None")},
     "pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
-            "output_limit": ("number", "None")},
+            "output_limit": ("number", "None"), "kd_max": ("number", "None")},
     "fgs_pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
-                "output_limit": ("number", "None"), "defuzzification": ("string",)},
+                "output_limit": ("number", "None"), "defuzzification": ("string",), "kd_max": ("number", "None")},
 }
 _REQUIRED_ARGS = {"ffnn": ("dof",), "fngs": ("dof",), "pid": ("dof", "dt", "feedforward"),
                   "fgs_pid": ("dof", "dt", "feedforward")}

@@ -9,3 +9,4 @@ ffnn:
 gains: ${baselines.pid.gains}  # initial PID gains, as the PID baseline
 integral_limit: 1.0     # rad s
 decoupling: true        # torque mode: PID output scaled by M_hat(q)
+kd_max: ${baselines.pid.kd_max}  # cap of k_d, as the PID baseline

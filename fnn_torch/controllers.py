@@ -203,7 +203,7 @@ class TunablePID(nn.Module):
 
     @property
     def gains(self) -> torch.Tensor:
-        """(3, n): rows k_p, k_i, k_d = w²; with ``kd_max`` k_d = kd_max tanh(w² / kd_max) (the sampled loop's bound)."""
+        """(3, n): rows k_p, k_i, k_d = w²; with ``kd_max`` k_d = kd_max tanh(w² / kd_max) (the sampled-loop cap)."""
         k = self.gain_weight * self.gain_weight
         if self.kd_max is not None:
             k = torch.cat([k[:2], bounded(k[2:], self.kd_max)])

@@ -401,12 +401,13 @@ def aggregate_rows(agg: dict) -> list[list]:
 
 
 def _nan_to_null(x):
-    """NaN (e.g. a settling time past the horizon) as JSON null: strict JSON has no NaN."""
+    """NaN (e.g. a settling time past the horizon) and ±inf (a convergence check whose rollout diverged) as JSON
+    null: strict JSON has neither."""
     if isinstance(x, dict):
         return {k: _nan_to_null(v) for k, v in x.items()}
     if isinstance(x, list):
         return [_nan_to_null(v) for v in x]
-    return None if isinstance(x, float) and math.isnan(x) else x
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, writer):

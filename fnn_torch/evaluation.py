@@ -45,8 +45,8 @@ OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "metho
 # Each headline metric's change is |a - b| / max(|b|, floor): the floor, in the metric's unit, keeps a value
 # near zero (a 0.01 % overshoot) from reading as a large relative move.
 CONVERGENCE_TOLERANCE = 0.01
-CONVERGENCE_METRICS = {"rmse": 0.0, "max_abs_error": 0.0, "overshoot": 0.1, "settling_time": 0.0,
-                       "steady_state_error": 1e-6}
+CONVERGENCE_METRICS = {"rmse": 0.0, "max_abs_error": 0.0, "overshoot": 1.0, "settling_time": 0.01,
+                       "steady_state_error": 1e-6}  # floors: rad, rad, % points, s, rad
 
 
 def convergence_step(dt: float, control_dt: float) -> float:

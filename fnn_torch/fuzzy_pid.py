@@ -143,7 +143,8 @@ class FuzzyGainPID(nn.Module):
 
     Parameters
     ----------
-    kp, kd: initial ranges ``(min, max)`` of K_p and K_d, each a number or one value per joint.
+    kp, kd: initial ranges ``(min, max)`` of K_p and K_d, each a number or one value per joint (kd None: (0.1, 0.2) s,
+        or a quarter to a half of ``kd_max``).
     error_scale, rate_scale: initial e_M (rad) and ė_M (rad/s), a number or one per joint: the errors
         at which e and ė are "big" (NB/PB); beyond them the memberships saturate.
     dof: number of joints. dt: control period (s), for the integral.
@@ -156,7 +157,7 @@ class FuzzyGainPID(nn.Module):
     each (..., n).
     """
 
-    def __init__(self, kp=(1.0, 2.0), kd=(0.1, 0.2), *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float = 2e-3,
+    def __init__(self, kp=(1.0, 2.0), kd=None, *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float = 2e-3,
                  feedforward: str = "none", integral_limit: float = math.inf, output_limit: float | None = None,
                  defuzzification: str = "singleton", kd_max: float | None = None):
         super().__init__()
@@ -174,6 +175,8 @@ class FuzzyGainPID(nn.Module):
         self.dof, self.dt, self.feedforward, self.defuzzification = dof, _check_dt(dt), feedforward, defuzzification
         self.integral_limit, self.output_limit = float(integral_limit), output_limit
         self.kd_max = _check_bound(kd_max, "kd_max")
+        if kd is None:  # (0.1, 0.2) s, inside the cap (a checkpoint's weights replace it on loading)
+            kd = (0.1, 0.2) if self.kd_max is None else (0.25 * self.kd_max, 0.5 * self.kd_max)
         kp_min, kp_max = _range(kp, dof, "kp", 0.0)
         kd_min, kd_max = _range(kd, dof, "kd", MIN_POSITIVE)
         if self.kd_max is not None:  # the unbounded range whose bounded image is the given one
@@ -262,13 +265,15 @@ class FuzzyGainPID(nn.Module):
 
 
 def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
-                  feedback_only: bool = False, kd_max: float | None = None) -> FuzzyGainPID:
+                  feedback_only: bool = False, kd_max: float | None = None,
+                  start_fraction: float | None = None) -> FuzzyGainPID:
     """The fuzzy gain-scheduled PID of a ``controller`` config section (conf/controller/fgs_pid.yaml).
 
     As :func:`fnn_torch.registry.build_pid`: torque-mode gain ranges are per unit inertia and
     multiplied by the nominal M̂_ii(0) (K_i = K_p²/(α K_d) then scales with it too), unless the
     output is itself multiplied by M̂(q) (``feedback_only``); servo mode adds the position
-    feed-forward u_ff = q_d unless ``feedback_only``.
+    feed-forward u_ff = q_d unless ``feedback_only``. ``kd_max`` caps K_d; with ``start_fraction`` an
+    initial K_d range above the cap starts at (½, 1) × ``start_fraction`` × the cap.
     """
     g = section["gains"][mode]
     scale = torch.ones(nominal.dof, dtype=torch.float64)
@@ -276,6 +281,8 @@ def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
         scale = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).diagonal().detach()
     kp, kd = ((float(g[f"{k}_min"]) * scale.to(torch.float64), float(g[f"{k}_max"]) * scale.to(torch.float64))
               for k in ("kp", "kd"))
+    if kd_max is not None and start_fraction is not None:  # a range above a derived cap starts just under it
+        kd = (kd[0].clamp(max=0.5 * start_fraction * kd_max), kd[1].clamp(max=start_fraction * kd_max))
     return FuzzyGainPID(kp, kd, error_scale=section["error_scale"], rate_scale=section["rate_scale"], dof=nominal.dof,
                         dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
                         integral_limit=section["integral_limit"], defuzzification=section["defuzzification"],

@@ -100,7 +100,6 @@ class FNNSection:
 
 
 @dataclass
-@dataclass
 class PIDSection:
     name: str
     gains: PIDGainsByMode
@@ -178,6 +177,8 @@ def build_pid(section: dict, nominal: RobotModel, mode: str, dt: float, feedback
         inertia = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).diagonal().detach()
         gains = [k * inertia.to(torch.float64) for k in gains]
     kd_max = derivative_bound(section.get("kd_max"), nominal, mode, dt, servo, per_inertia=not feedback_only)
+    if kd_max is not None and section.get("kd_max") == "auto":
+        gains[2] = gains[2].clamp(max=START_FRACTION * kd_max)
     return TunablePID(*gains, dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
                       integral_limit=section["integral_limit"], kd_max=kd_max)
 
@@ -196,6 +197,7 @@ def _proposed(feedforward, feedback, nominal: RobotModel, plant: Plant, decoupli
 
 
 DERIVATIVE_MARGIN = 0.5  # kv_max / kd_max: auto = this fraction (a 6 dB gain margin) of the sampled loop's flip limit
+START_FRACTION = 0.9  # under an auto cap, an initial derivative gain above this fraction of the cap starts here
 
 
 def derivative_bound(value, nominal: RobotModel, mode: str, control_dt: float, servo=None,
@@ -217,11 +219,14 @@ def derivative_bound(value, nominal: RobotModel, mode: str, control_dt: float, s
 def _fnn(section, nominal, plant, control_dt, ffnn):
     s, g = section["fngs"], section["fngs"]["gains"][plant.mode]
     kv_max = derivative_bound(s["kv_max"], nominal, plant.mode, control_dt, plant.servo)
-    if kv_max is not None and g["kv"] >= kv_max:
-        raise ConfigError(f"config key controller.fngs.gains.{plant.mode}.kv is {g['kv']}; allowed: below "
-                          f"fngs.kv_max = {kv_max:.4g} (the sampled loop's bound)")
+    kv = g["kv"]
+    if kv_max is not None and s["kv_max"] == "auto":
+        kv = min(kv, START_FRACTION * kv_max)
+    elif kv_max is not None and kv >= kv_max:
+        raise ConfigError(f"config key controller.fngs.gains.{plant.mode}.kv is {kv}; allowed: below "
+                          f"fngs.kv_max = {kv_max:.4g}")
     fngs = FNGS(nominal.dof, error_scale=s["error_scale"], rate_scale=s["rate_scale"], kp=g["kp"], ki=g["ki"],
-                kv=g["kv"], centers=s["centers"], width=s["width"], membership=s["membership"],
+                kv=kv, centers=s["centers"], width=s["width"], membership=s["membership"],
                 use_table1=s["use_table1"], dt=control_dt, integral_limit=s["integral_limit"],
                 integral=s["integral"], kv_max=kv_max, min_width=s["min_width"])
     return _proposed(ffnn, fngs, nominal, plant, section["decoupling"], section["nominal_bias"]), fngs
@@ -243,7 +248,8 @@ def _fgs_pid(section, nominal, plant, control_dt, ffnn):
             raise ConfigError(f"config section {section['name']}.gains.{mode}: kp_max must be >= kp_min and kd_max "
                               f">= kd_min, got {g}")
     kd_max = derivative_bound(section["kd_max"], nominal, plant.mode, control_dt, plant.servo, per_inertia=True)
-    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt, kd_max=kd_max)
+    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt, kd_max=kd_max,
+                         start_fraction=START_FRACTION if section["kd_max"] == "auto" else None)
     return ctrl, ctrl
 
 

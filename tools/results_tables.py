@@ -32,11 +32,10 @@ sys.path.insert(0, str(ROOT))
 
 from fnn_torch.claims import format_claims, paper_claims  # noqa: E402
 
-SIMULATION = RESULTS / "simulation" / "metrics.json"  # evaluate.py runs=<the 5-seed sweep> scenario=all
-SCENARIOS = {"case1_sine": ("rmse", "case 1 RMSE"), "case2_decoupling": ("coupling_index", "case 2 coupling"),
-             "case3_step": ("overshoot", "case 3 overshoot [%]")}
-SIM_METRICS = (("case1_sine", "rmse"), ("case2_decoupling", "coupling_index"), ("case3_step", "overshoot"),
-               ("case3_step", "settling_time"), ("case3_step", "steady_state_error"))
+SIMULATION = RESULTS / "simulation"  # <scenario>/metrics.json: evaluate.py runs=<the 5-seed sweep> scenario=<scenario>
+SIM_METRICS = (("case1_sine", "rmse"), ("case1_sine", "nyquist_energy"), ("case2_decoupling", "coupling_index"),
+               ("case3_step", "overshoot"), ("case3_step", "settling_time"), ("case3_step", "steady_state_error"),
+               ("case3_step", "nyquist_energy"))
 
 
 def _load(path: Path) -> dict:
@@ -61,14 +60,23 @@ def _pm(i: dict) -> str:
     return f"{i['mean']:.3g} ± {i['half_width']:.2g}"
 
 
+def _simulation() -> list[dict]:
+    paths = sorted(SIMULATION.glob("*/metrics.json"))
+    if not paths:
+        raise SystemExit(f"error: no {SIMULATION.relative_to(ROOT)}/<scenario>/metrics.json; run the commands in "
+                         "results/README.md")
+    return [_load(p) for p in paths]
+
+
 def claims_table() -> str:
-    return format_claims(paper_claims([_load(SIMULATION)], None))
+    return format_claims(paper_claims(_simulation(), None))
 
 
 def simulation_table() -> str:
-    """Mean ± 95 % half-width over the seeds, per controller and joint, for the headline metric of each scenario."""
-    agg = _load(SIMULATION)["aggregate"]
-    by_name = {s["scenario"]: s for s in agg["scenarios"]}
+    """Mean ± 95 % half-width over the seeds, per controller and joint, for the headline metrics of each scenario."""
+    aggregates = [m["aggregate"] for m in _simulation()]
+    agg = aggregates[0]
+    by_name = {s["scenario"]: s for a in aggregates for s in a["scenarios"]}
     cols = [(sc, m) for sc, m in SIM_METRICS if sc in by_name]
     names = []
     for sc, _ in cols:
@@ -93,10 +101,45 @@ def convergence_table() -> str:
 
 
 def gradients_table() -> str:
-    return _benchmark("gradients").report(_load(ROOT / "benchmarks" / "results" / "gradients.json"))
+    return _benchmark("gradients").tables(_load(ROOT / "benchmarks" / "results" / "gradients.json"))
 
 
-TABLES = {"claims": claims_table, "simulation": simulation_table, "convergence": convergence_table,
+TRAINING_GRADIENTS = RESULTS / "simulation" / "training_gradients.json"
+
+
+def collect_gradients(sweep: Path) -> dict:
+    """The logged stage-2 gradient norms (``<stage>/grad_norm``, before clipping) of every run of a sweep dir."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    runs = []
+    for run in sorted(p for p in sweep.iterdir() if (p / "tb").is_dir()):
+        events = EventAccumulator(str(run / "tb"), size_guidance={"scalars": 0})
+        events.Reload()
+        norms = {tag.split("/")[0]: [e.value for e in events.Scalars(tag)]
+                 for tag in events.Tags()["scalars"] if tag.endswith("/grad_norm")}
+        runs.append({"run": run.name, "grad_norm": norms})
+    return {"command": f"python tools/results_tables.py --collect-gradients {sweep}", "runs": runs}
+
+
+def training_gradients_table() -> str:
+    """Per run and stage: the median, the largest epoch and its ratio to the median; the FN-GS over the PID."""
+    data = _load(TRAINING_GRADIENTS)
+    lines = ["| run | stage | epochs | median norm | max norm | max / median | median / PID's median |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for run in data["runs"]:
+        pid = run["grad_norm"].get("pid")
+        pid_median = sorted(pid)[len(pid) // 2] if pid else None
+        for stage, norms in run["grad_norm"].items():
+            ordered = sorted(norms)
+            median = ordered[len(ordered) // 2]
+            ratio = f"{median / pid_median:.3g}" if pid_median else "—"
+            lines.append(f"| {run['run']} | {stage} | {len(norms)} | {median:.3g} | {max(norms):.3g} | "
+                         f"{max(norms) / median:.3g} | {ratio} |")
+    return "\n".join(lines)
+
+
+TABLES = {"training_gradients": training_gradients_table, "claims": claims_table, "simulation": simulation_table,
+          "convergence": convergence_table,
           "gradients": gradients_table}
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /table:(?P=name) -->)", re.S)
 
@@ -120,7 +163,12 @@ def render(text: str) -> tuple[str, list[str]]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true", help="fail if a table in README.md is not what the JSON gives")
+    parser.add_argument("--collect-gradients", metavar="SWEEP", help="write results/simulation/training_gradients.json "
+                        "from the TensorBoard logs of a train.py sweep dir, then the tables")
     args = parser.parse_args(argv)
+    if args.collect_gradients:
+        TRAINING_GRADIENTS.parent.mkdir(parents=True, exist_ok=True)
+        TRAINING_GRADIENTS.write_text(json.dumps(collect_gradients(Path(args.collect_gradients)), indent=1) + "\n")
     text = README.read_text()
     new, changed = render(text)
     if args.check:

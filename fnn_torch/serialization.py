@@ -181,6 +181,6 @@ def _build(cls, args: dict, state: dict) -> nn.Module:
     limit = args.get("integral_limit", math.inf)
     try:
         return TunablePID(torch.ones(dof), dof=dof, dt=args["dt"], feedforward=args["feedforward"],
-                          integral_limit=limit, output_limit=args.get("output_limit"))
+                          integral_limit=limit, output_limit=args.get("output_limit"), kd_max=args.get("kd_max"))
     except (TypeError, ValueError, RuntimeError) as exc:
         raise ValueError(f"pid model_args {args} are invalid: {_first_line(exc)}") from exc

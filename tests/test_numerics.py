@@ -195,3 +195,18 @@ def test_evaluation_flags_an_unconverged_integrator(servo_plant):
     semi, rk4 = checks["semi_implicit"], checks["rk4"]
     assert not semi[0]["converged"] and semi[0]["change"] > 0.01 and "not converged" in semi[1]
     assert rk4[0]["converged"] and rk4[0]["change"] < 1e-3 and "not converged" not in rk4[1]
+
+
+def test_capped_gains_survive_a_checkpoint_round_trip():
+    """A capped controller rebuilt from its dict has the same effective gains (the cap is in its model_args)."""
+    from fnn_torch.controllers import TunablePID
+    from fnn_torch.fuzzy_pid import FuzzyGainPID
+    from fnn_torch.serialization import controller_from_dict, controller_to_dict
+
+    pid = TunablePID([5.0, 4.0], [15.0, 12.0], [0.17, 0.1], dt=T_C, kd_max=0.174)
+    fgs = FuzzyGainPID((2.0, 3.0), (0.05, 0.15), dof=2, dt=T_C, kd_max=0.174)
+    fngs = FNGS(2, kv=0.16, kv_max=0.174, integral="incremental", min_width=0.25)
+    for module, gains in ((pid, lambda m: m.gains), (fgs, lambda m: m.ranges), (fngs, lambda m: m.rule_gains)):
+        back = controller_from_dict(controller_to_dict(module))
+        torch.testing.assert_close(gains(back), gains(module), rtol=0, atol=0)
+    assert float(pid.gains[2, 0]) == pytest.approx(0.17, rel=1e-12)

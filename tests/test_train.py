@@ -599,7 +599,7 @@ def test_ffnn_pid_main_controller_keeps_its_own_checkpoint(tmp_path):
     assert not torch.equal(main["state_dict"]["gain_weight"], baseline["state_dict"]["gain_weight"])
     table_row = next(line for line in (run / "eval.md").read_text().splitlines() if line.startswith("| ffnn_pid "))
     out = tmp_path / "eval"
-    ev = subprocess.run([sys.executable, "evaluate.py", f"run_dir={run}", "horizon=0.2", "integrator=semi_implicit",
+    ev = subprocess.run([sys.executable, "evaluate.py", f"run_dir={run}", "horizon=0.2", "integrator=rk4",
                          "dt=0.002", f"hydra.run.dir={out}"],
                         cwd=REPO, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)
     assert ev.returncode == 0, ev.stderr[-3000:]

@@ -232,7 +232,12 @@ def check_png(path: Path) -> None:
 def test_case1_writes_every_output(evaluations):
     out = succeeded(evaluations, "case1")
     result = load_json(out / "metrics.json")
-    assert set(result) == {"scenario", "robot", "controllers", "status", "optimal"}  # the optimal row by default
+    # the optimal row by default, and the convergence check (trainer.eval_check: true)
+    assert set(result) == {"scenario", "robot", "controllers", "status", "optimal", "convergence"}
+    check = result["convergence"]
+    assert set(check) == {"dt", "check_dt", "tolerance", "controllers"} and check["tolerance"] == 0.01
+    assert set(check["controllers"]) == set(result["controllers"]) - {"optimal"}
+    assert all(set(c) == {"change", "where", "converged"} for c in check["controllers"].values())
     check_result(result, "case1_sine", TRACKING)
     assert set(result["optimal"]) == {"iterations", "converged", "tolerance", "method", "warm_start"}
     best = result["controllers"]["optimal"]["rmse"]
@@ -300,7 +305,9 @@ def test_case3_step_metrics(evaluations):
         # |r_final − q(T)| ≤ max |e| with r_final = 0.5 rad
         assert all(s <= m + 1e-12 for s, m in zip(values["steady_state_error"], values["max_abs_error"]))
         if name != "ffnn":  # feedback holds q(0.1 s) = 0; the FF-NN alone drifts (its bias) before the step
-            assert all(m >= 0.5 - 1e-9 for m in values["max_abs_error"])  # e = 0.5 rad right after the step
+            # e = 0.5 rad right after the step; with an FF-NN its bias moves the arm < 1 mrad before feedback holds it
+            slack = 1e-3 if name in ("fnn", "ffnn_pid") else 1e-9
+            assert all(m >= 0.5 - slack for m in values["max_abs_error"]), (name, values["max_abs_error"])
     report = (out / "report.md").read_text()
     assert "overshoot j0 [%]" in report and "settling_time j1 [s]" in report
     check_report(report, result)

@@ -144,6 +144,11 @@ TABLES = {"training_gradients": training_gradients_table, "claims": claims_table
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /table:(?P=name) -->)", re.S)
 
 
+def present(text: str) -> list[str]:
+    """The names of the tables ``text`` marks."""
+    return [m.group("name") for m in BLOCK.finditer(text)]
+
+
 def render(text: str) -> tuple[str, list[str]]:
     """(README with every marked table regenerated, names of the tables whose text changed)."""
     changed = []

@@ -42,7 +42,8 @@ OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "metho
 
 
 # A simulated number counts once halving the step moves it by less than CONVERGENCE_TOLERANCE (SPEC §10).
-# Each headline metric's change is |a - b| / max(|b|, floor): the floor, in the metric's unit, keeps a value
+# Each headline metric's change is |a - b| / max(|a|, floor), a the reported value and b the check's: the floor,
+# in the metric's unit, keeps a value
 # near zero (a 0.01 % overshoot) from reading as a large relative move.
 CONVERGENCE_TOLERANCE = 0.01
 CONVERGENCE_METRICS = {"rmse": 0.0, "max_abs_error": 0.0, "overshoot": 1.0, "settling_time": 0.01,

@@ -43,7 +43,7 @@ import math
 import torch
 from torch import nn
 
-from .controllers import bounded, bounded_inverse, integrate_error
+from .controllers import _check_bound, bounded, bounded_inverse, integrate_error
 
 __all__ = ["FNGS", "MEMBERSHIP_FUNCTIONS", "TABLE1_RULES", "INTEGRAL_FORMS", "rule_masks"]
 
@@ -112,8 +112,6 @@ class FNGS(nn.Module):
         super().__init__()
         if integral not in INTEGRAL_FORMS:
             raise ValueError(f'unknown integral form "{integral}"; choose one of {", ".join(INTEGRAL_FORMS)}')
-        if kv_max is not None and not (isinstance(kv_max, (int, float)) and kv_max > 0 and math.isfinite(kv_max)):
-            raise ValueError(f"kv_max must be a positive number or None, got {kv_max!r}")
         if not (isinstance(dof, int) and dof >= 1):
             raise ValueError(f"dof must be a positive integer, got {dof!r}")
         if membership not in MEMBERSHIP_FUNCTIONS:
@@ -131,7 +129,7 @@ class FNGS(nn.Module):
             raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
         self.dof, self.dt, self.membership, self.use_table1 = dof, float(dt), membership, bool(use_table1)
         self.integral_limit, self.output_limit, self.min_width = float(integral_limit), output_limit, float(min_width)
-        self.integral, self.kv_max = integral, None if kv_max is None else float(kv_max)
+        self.integral, self.kv_max = integral, _check_bound(kv_max, "kv_max")
         c = torch.as_tensor(centers, dtype=torch.float64)
         if c.shape != (3,):
             raise ValueError(f"centers must be three values (NB, S, PB), got shape {tuple(c.shape)}")

@@ -16,7 +16,7 @@ controller that diverges in a scenario is reported as diverged, and the others g
 With ``runs=`` every run of one experiment (same config but for the seed) is evaluated the same
 way, and the outputs hold, per scenario, controller, metric and joint, the mean over seeds with
 its 95 % Student-t interval and the main controller's paired differences against each baseline
-(:mod:`fnn_torch.statistics`); figures and ``tb/`` are those of the first run.
+(:mod:`fnn_torch.eval.statistics`); figures and ``tb/`` are those of the first run.
 """
 
 from __future__ import annotations
@@ -34,19 +34,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 
-from fnn_torch import figures
-from fnn_torch import statistics as S
-from fnn_torch.checkpoint import CheckpointError, load_checkpoint
-from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import (
-    ConfigError,
-    Experiment,
-    build_scenario,
-    validate,
-    validate_evaluate,
-    validate_scenario,
-)
-from fnn_torch.evaluation import (
+from fnn_torch.eval import figures
+from fnn_torch.eval import statistics as S
+from fnn_torch.eval.evaluation import (
     GRID_AXES,
     evaluate_scenario,
     format_table,
@@ -55,9 +45,18 @@ from fnn_torch.evaluation import (
     scenario_reference,
     verdict,
 )
-from fnn_torch.metrics import METRIC_UNITS
-from fnn_torch.rollout import simulate
-from fnn_torch.rundir import (
+from fnn_torch.eval.metrics import METRIC_UNITS
+from fnn_torch.run.checkpoint import CheckpointError, load_checkpoint
+from fnn_torch.run.cli import run_cli, save_config_dir
+from fnn_torch.run.config import (
+    ConfigError,
+    Experiment,
+    build_scenario,
+    validate,
+    validate_evaluate,
+    validate_scenario,
+)
+from fnn_torch.run.rundir import (
     RUN_SECTIONS,
     RunDir,
     config_diff,
@@ -66,6 +65,7 @@ from fnn_torch.rundir import (
     removed_if_left_empty,
     run_experiment,
 )
+from fnn_torch.sim.rollout import simulate
 
 CONF = Path(__file__).resolve().parent / "conf"
 REPORT_METRICS = {False: ("rmse", "max_abs_error", "iae", "ise", "coupling_index", "reversal_rmse", "lag", "effort",

@@ -1,4 +1,4 @@
-"""python export.py — write a train.py run's controller as a self-contained real-time step (fnn_torch.export).
+"""python export.py — write a train.py run's controller as a self-contained real-time step (fnn_torch.run.export).
 
     python export.py run_dir=outputs/train/two_link-paper_simulation/<time>                    # NumPy only
     python export.py run_dir=<run> format=numba                                                # numba-compiled
@@ -20,8 +20,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from fnn_torch.cli import run_cli
-from fnn_torch.export import EXPORTABLE, FORMATS, export_run
+from fnn_torch.run.cli import run_cli
+from fnn_torch.run.export import EXPORTABLE, FORMATS, export_run
 from fnn_torch.schema import ConfigError
 
 

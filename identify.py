@@ -6,7 +6,7 @@
 
 Reads top to bottom: check the config, load the prior (the URDF and its actuator YAML) and the
 logs, differentiate them (``logs:``, Savitzky–Golay), fit inertials, armature and friction by
-least squares with the URDF as prior, refine them physically (:mod:`fnn_torch.identification`),
+least squares with the URDF as prior, refine them physically (:mod:`fnn_torch.learn.identification`),
 then write under the run dir ``outputs/identify/<robot>/<time>/``: ``<robot>.urdf`` +
 ``<robot>.yaml`` (``python train.py robot=urdf robot.name=<run>/<robot>.urdf`` reads them),
 ``identification.json`` and ``report.md``. The actuator (``plant.mode``, the servo loop, the
@@ -25,12 +25,12 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from fnn_torch import identification as ident
-from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import build_plant, check_top_level, locked_joints, robot_dir_name, trial, validate
-from fnn_torch.logs import load_logs
-from fnn_torch.robot import load_robot
-from fnn_torch.rundir import RunDirError, removed_if_left_empty
+from fnn_torch.learn import identification as ident
+from fnn_torch.learn.logs import load_logs
+from fnn_torch.model.robot import load_robot
+from fnn_torch.run.cli import run_cli, save_config_dir
+from fnn_torch.run.config import build_plant, check_top_level, locked_joints, robot_dir_name, trial, validate
+from fnn_torch.run.rundir import RunDirError, removed_if_left_empty
 from fnn_torch.schema import ConfigError, at_least, rule
 
 TOP_LEVEL = {

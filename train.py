@@ -11,7 +11,7 @@ TensorBoard under ``<run>/tb``, checkpoints under ``<run>/checkpoints``.
     python train.py                                   # the paper's 2-link case
     python train.py robot=puma560 experiment=paper_experiment
     python train.py trainer=smoke                     # seconds
-    python train.py data=logs/                        # stage 1 on measured logs (fnn_torch/logs.py)
+    python train.py data=logs/                        # stage 1 on measured logs (fnn_torch/learn/logs.py)
     python train.py resume=true hydra.run.dir=outputs/train/two_link-paper_simulation/<time>
 """
 
@@ -29,14 +29,14 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 
-from fnn_torch.cli import run_cli, save_config_dir
-from fnn_torch.config import RESUMABLE_KEYS, build_experiment, build_scenario, validate
-from fnn_torch.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
-from fnn_torch.registry import build_pid, compared_controllers, controller_spec
-from fnn_torch.rollout import worth_compiling
-from fnn_torch.rundir import RunDir, removed_if_left_empty
+from fnn_torch.control.registry import build_pid, compared_controllers, controller_spec
+from fnn_torch.eval.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
+from fnn_torch.run.cli import run_cli, save_config_dir
+from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, validate
+from fnn_torch.run.rundir import RunDir, removed_if_left_empty
+from fnn_torch.run.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
 from fnn_torch.schema import ConfigError
-from fnn_torch.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
+from fnn_torch.sim.rollout import worth_compiling
 
 
 def seed_everything(seed: int) -> None:

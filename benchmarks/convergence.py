@@ -5,12 +5,12 @@ Case (conf/): the train config's defaults (two_link, plant/paper_table2: the Tab
 period, zero-order hold), composed with Hydra; scenarios case1_sine (10 s) and case3_step (3 s) from
 conf/scenario/ (case2_decoupling with --scenarios: its coupling index costs 1 + dof rollouts). Controllers:
 fixed-gain PIDs (kp = 2, ki = 10, kd = 0.1 and 0.3 s; 0.3 s is near the 2 ms ZOH flip limit of
-fnn_torch.controllers.derivative_flip_limit), CTC and MRGS as the registry builds them, and with --run-dir every
+fnn_torch.control.controllers.derivative_flip_limit), CTC and MRGS as the registry builds them, and with --run-dir every
 controller of that train run on its own plant and config (the run's CTC/MRGS only where they differ from conf/'s).
 
-For every (scenario, controller, scheme, integration step h): fnn_torch.evaluation.evaluate_scenario with
+For every (scenario, controller, scheme, integration step h): fnn_torch.eval.evaluation.evaluate_scenario with
 dt = h, control_dt = 2 ms, integrator = scheme (eager, float64, one thread, no grad), and
-fnn_torch.rollout.spectral_radii over the scenario's first 1 s (every 50 control steps): max spectral radius of the
+fnn_torch.sim.rollout.spectral_radii over the scenario's first 1 s (every 50 control steps): max spectral radius of the
 one-step (one control period) Jacobian and its most negative real eigenvalue (< -1: flip, chatter at Nyquist).
 Steps h = 2, 1, 0.5 ms (semi-implicit, cheaper, also 0.25 ms; --quick: 2, 1 ms and 2 s horizons); schemes
 semi_implicit and rk4 (euler with --schemes).
@@ -33,12 +33,12 @@ from pathlib import Path
 import harness
 import torch
 
-from fnn_torch.config import build_experiment, build_scenario, validate
-from fnn_torch.controllers import PID, derivative_flip_limit
-from fnn_torch.evaluation import evaluate_scenario, scenario_applies, scenario_plant, scenario_reference
-from fnn_torch.registry import CONTROLLERS
-from fnn_torch.rollout import spectral_radii
-from fnn_torch.rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
+from fnn_torch.control.controllers import PID, derivative_flip_limit
+from fnn_torch.control.registry import CONTROLLERS
+from fnn_torch.eval.evaluation import evaluate_scenario, scenario_applies, scenario_plant, scenario_reference
+from fnn_torch.run.config import build_experiment, build_scenario, validate
+from fnn_torch.run.rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
+from fnn_torch.sim.rollout import spectral_radii
 
 THREADS = 1
 CONTROL_DT = float(harness.conf("trainer/default", "control_dt"))  # s, the ZOH period (2 ms)

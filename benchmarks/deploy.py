@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Latency of one B=1 controller step, exported (fnn_torch.export: NumPy, numba) vs the torch module itself.
+"""Latency of one B=1 controller step, exported (fnn_torch.run.export: NumPy, numba) vs the torch module itself.
 
 Cases (issue 13's targets): the proposed controller in servo mode on two_link (u = u_FF + u_FN, target
 <= 20 µs) and in torque mode on the PUMA 560 with the decoupling τ = FFNN + M̂(q) u_FN (target <= 50 µs),
@@ -25,10 +25,10 @@ import numpy as np
 import torch
 
 import fnn_torch
-from fnn_torch.export import export_controller, load_exported
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.proposed import FNNController
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.proposed import FNNController
+from fnn_torch.run.export import export_controller, load_exported
 
 CONTROL_DT = harness.conf("trainer/default")["control_dt"]  # s
 FNGS_CONF = harness.conf("controller/fnn")["fngs"]

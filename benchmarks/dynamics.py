@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""µs per sample of fnn_torch.dynamics (inverse_dynamics, mass_matrix, forward_dynamics aba / crba) vs Pinocchio.
+"""µs per sample of fnn_torch.model.dynamics (inverse_dynamics, mass_matrix, forward_dynamics aba / crba) vs Pinocchio.
 
 Forward only and forward + backward (grad of the outputs' sum w.r.t. q and qd), puma560 and chain7
 (tests/urdf_gen.random_chain_urdf(0, 7); Pinocchio loads the same file), batch 1 / 256 / 4096, float32 /
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 import fnn_torch
-from fnn_torch.dynamics import forward_dynamics, inverse_dynamics, mass_matrix
+from fnn_torch.model.dynamics import forward_dynamics, inverse_dynamics, mass_matrix
 
 sys.path.insert(0, str(harness.ROOT / "tests"))
 from urdf_gen import random_chain_urdf, write_urdf  # noqa: E402
@@ -277,7 +277,8 @@ def measure(args, save) -> dict:
     info.update(loadavg_end=harness.load_check("end"),
                 wall_s={"total": time.perf_counter() - t_start, "eager_and_pinocchio": t_eager, "compile": spent})
     source = {"puma560": "fnn_torch built-in", "chain7": "tests/urdf_gen.random_chain_urdf(0, 7)"}
-    return {"benchmark": "fnn_torch.dynamics vs pinocchio, µs per sample", "machine": info, "chain7_urdf": chain_text,
+    return {"benchmark": "fnn_torch.model.dynamics vs pinocchio, µs per sample", "machine": info,
+            "chain7_urdf": chain_text,
             "robots": {name: {"dof": robots64[name].dof, "source": source[name]} for name in ROBOTS},
             "pinocchio": pin_res, "rows": [annotate(r, pin_res) for r in rows], "compile_skipped": skipped,
             "profile_inverse_dynamics": prof}

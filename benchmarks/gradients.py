@@ -40,14 +40,14 @@ from pathlib import Path
 import harness
 import torch
 
-from fnn_torch import stages
-from fnn_torch.config import build_experiment, validate
-from fnn_torch.registry import build_pid, controller_spec
-from fnn_torch.rollout import SimulationError, simulate, spectral_radii
-from fnn_torch.rundir import RUN_SECTIONS, RunDir, load_controllers, read_run_dir
+from fnn_torch.control.registry import build_pid, controller_spec
+from fnn_torch.learn.training import closed_loop_loss
+from fnn_torch.run import stages
+from fnn_torch.run.config import build_experiment, validate
+from fnn_torch.run.rundir import RUN_SECTIONS, RunDir, load_controllers, read_run_dir
+from fnn_torch.run.serialization import kind_of
 from fnn_torch.schema import ConfigError
-from fnn_torch.serialization import kind_of
-from fnn_torch.training import closed_loop_loss
+from fnn_torch.sim.rollout import SimulationError, simulate, spectral_radii
 
 WINDOWS = (25, 50, 100, 250, 500, None)  # control steps between detaches; None = full BPTT
 LONG_WINDOWS = (25, 100, 500, None)  # of the 2 s variant
@@ -121,7 +121,7 @@ def weight_sets(exp, ckpt_dir: Path | None):
     if ckpt_dir is None:
         ffnn, source = fitted_ffnn(exp), f"fitted: stages.train_ffnn, {config['trainer']['ffnn']['iterations']} its"
     else:
-        from fnn_torch.checkpoint import load_controller
+        from fnn_torch.run.checkpoint import load_controller
 
         ffnn = load_controller(ckpt_dir / "ffnn.pt", kind="ffnn", robot=exp.nominal.fingerprint(), dof=exp.dof)
         source = f"run checkpoint {ckpt_dir / 'ffnn.pt'}"

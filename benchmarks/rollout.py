@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The paper's rollout through ``fnn_torch.rollout.simulate``, eager and compiled, against MuJoCo.
+"""The paper's rollout through ``fnn_torch.sim.rollout.simulate``, eager and compiled, against MuJoCo.
 
 Case (conf/): scenario/case1_sine (two_link, 1° / 1 rad/s sine, 10 s), plant/torque, trainer/default (1 ms step,
 2 ms control, memory_budget_gb); ComputedTorque(kp=100, ki=10, k_v = 2 √k_p) on the exact model; one thread;
@@ -36,9 +36,10 @@ import torch
 import yaml
 
 import fnn_torch
-from fnn_torch import reference, rollout
-from fnn_torch.config import build_plant
-from fnn_torch.controllers import ComputedTorque
+from fnn_torch import reference
+from fnn_torch.control.controllers import ComputedTorque
+from fnn_torch.run.config import build_plant
+from fnn_torch.sim import rollout
 
 SCENARIO, PLANT, TRAINER = (harness.conf(n) for n in ("scenario/case1_sine", "plant/torque", "trainer/default"))
 ROBOT, HORIZON = SCENARIO["robot"], float(SCENARIO["horizon"])  # two_link, 10 s

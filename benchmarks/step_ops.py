@@ -15,12 +15,12 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 import fnn_torch
 from fnn_torch import reference
-from fnn_torch.config import build_plant
-from fnn_torch.controllers import ComputedTorque
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.proposed import FNNController
-from fnn_torch.rollout import simulate
+from fnn_torch.control.controllers import ComputedTorque
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.proposed import FNNController
+from fnn_torch.run.config import build_plant
+from fnn_torch.sim.rollout import simulate
 
 STEPS = 40
 TRAINER = harness.conf("trainer/default")

@@ -16,7 +16,7 @@ integrator: null        # semi_implicit, rk4 or euler (null: the run's trainer.e
 compile: null           # torch.compile the closed loop: true, false, auto (null: the run's trainer.compile)
 check_convergence: null # rerun every controller at 2 dt (or dt/2) and flag a headline metric that moves > 1 % (null: the run's trainer.eval_check)
 overwrite: false        # true: write into an output dir that already holds an evaluation (it is replaced)
-optimal:                # the optimal row (best open-loop input on the exact plant, fnn_torch.optimal); null: none
+optimal:                # the optimal row (best open-loop input on the exact plant, fnn_torch.eval.optimal); null: none
   max_iterations: 30    # Gauss-Newton iterations at most
   tolerance: 0.001      # stop when the mean relative loss improvement over 3 iterations is below this
 

@@ -6,7 +6,7 @@ defaults:
   - override hydra/job_logging: stdout  # no <job>.log file: the scripts print, they do not log
   - _self_
 
-data: ???               # measured logs: a .csv/.npz file or a directory of them (format: fnn_torch/logs.py)
+data: ???               # measured logs: a .csv/.npz file or a directory of them (format: fnn_torch/learn/logs.py)
 truth: null             # simulated logs only: the true arm (built-in name or URDF path) for a true-vs-identified table
 num_threads: 1          # torch intra-op threads (null = torch's default)
 logs:                   # how the logs are differentiated (Savitzky-Golay) and split; same keys as train.py's

@@ -21,7 +21,7 @@ dtype: float64          # float32 or float64
 resume: false           # continue the run dir (give it: hydra.run.dir=<run>) from checkpoints/last.pt
 overwrite: false        # true: a fresh run may replace a run already in hydra.run.dir (its outputs are deleted)
 experiment_name: paper_simulation  # set by the experiment file; names the run dir
-data: null              # measured logs for stage 1: a .csv/.npz file or a directory of them (format: fnn_torch/logs.py); null = the model
+data: null              # measured logs for stage 1: a .csv/.npz file or a directory of them (format: fnn_torch/learn/logs.py); null = the model
 logs:                   # how the logs are differentiated (Savitzky-Golay) and split
   window: 81            # samples (odd): 162 ms at 2 ms sampling (README "Learning from logs": 31 samples bias eq. 10's J/k_p by 5 % at 0.05 deg noise)
   order: 4              # polynomial degree, >= 2 (q_ddot) and < window

@@ -1,4 +1,4 @@
-"""Simulated bench logs in the format ``train.py data=`` and ``identify.py data=`` read (fnn_torch/logs.py).
+"""Simulated bench logs in the format ``train.py data=`` and ``identify.py data=`` read (fnn_torch/learn/logs.py).
 
 A stand-in for a real arm's logger: the arm of ``--robot`` on the plant of ``--plant`` (the
 ``conf/plant`` options), its masses and inertias scaled by ``--inertia-scale`` and its friction by
@@ -22,11 +22,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fnn_torch.config import build_experiment, validate
-from fnn_torch.controllers import PID, ComputedTorque
-from fnn_torch.logs import record_log, write_log
-from fnn_torch.plant import randomize_plant
-from fnn_torch.reference import make_reference, time_grid
+from fnn_torch.control.controllers import PID, ComputedTorque
+from fnn_torch.learn.logs import record_log, write_log
+from fnn_torch.run.config import build_experiment, validate
+from fnn_torch.sim.plant import randomize_plant
+from fnn_torch.sim.reference import make_reference, time_grid
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 

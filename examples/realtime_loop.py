@@ -17,8 +17,8 @@ some sleep: Linux throttles a FIFO task that never sleeps, 50 ms in every second
 
 Without ``--export`` the controller is built here: the proposed FF-NN + FN-GS for the servo two_link
 of the paper's Table 2 plant, its FF-NN fitted on the nominal servo's inverse dynamics (stage 1,
-``fnn_torch.training.fit_ffnn``, about a second), its FN-GS at the initial gains of
-conf/controller/fnn.yaml; then exported with ``fnn_torch.export`` into a temporary directory.
+``fnn_torch.learn.training.fit_ffnn``, about a second), its FN-GS at the initial gains of
+conf/controller/fnn.yaml; then exported with ``fnn_torch.run.export`` into a temporary directory.
 The plant is conf/plant/paper_table2.yaml (servo) or conf/plant/torque.yaml (torque), by the
 export's mode, for the robot the manifest names. Garbage collection is off during the loop.
 """
@@ -42,9 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import fnn_torch  # noqa: E402
-from fnn_torch.config import build_plant  # noqa: E402
-from fnn_torch.export import export_controller, load_exported  # noqa: E402
-from fnn_torch.rollout import LoopState, StepInputs, Timing, control_step  # noqa: E402
+from fnn_torch.run.config import build_plant  # noqa: E402
+from fnn_torch.run.export import export_controller, load_exported  # noqa: E402
+from fnn_torch.sim.rollout import LoopState, StepInputs, Timing, control_step  # noqa: E402
 
 
 def conf(name: str) -> dict:
@@ -53,11 +53,11 @@ def conf(name: str) -> dict:
 
 def fresh_export(out_dir: Path, fmt: str, dt: float) -> Path:
     """The proposed controller for the servo two_link (FF-NN fitted on the nominal inverse servo), exported."""
-    from fnn_torch.ffnn import FFNN
-    from fnn_torch.fuzzy import FNGS
-    from fnn_torch.proposed import FNNController
-    from fnn_torch.reference import multisine, time_grid
-    from fnn_torch.training import ffnn_targets, fit_ffnn
+    from fnn_torch.control.ffnn import FFNN
+    from fnn_torch.control.fuzzy import FNGS
+    from fnn_torch.control.proposed import FNNController
+    from fnn_torch.learn.training import ffnn_targets, fit_ffnn
+    from fnn_torch.sim.reference import multisine, time_grid
 
     robot = fnn_torch.load_robot("two_link")
     plant = build_plant(conf("plant/paper_table2"), robot, {})
@@ -172,7 +172,7 @@ def realtime_setup(args) -> None:
 def run(ctrl, plant, args, period: float) -> None:
     n, steps = plant.dof, int(round(args.duration / period))
     t = torch.arange(steps + 1, dtype=torch.float64) * period
-    ref = fnn_torch.reference.sine(t, dof=n, amplitude=args.amplitude, omega=args.omega)
+    ref = fnn_torch.sim.reference.sine(t, dof=n, amplitude=args.amplitude, omega=args.omega)
     timing, held = Timing(period / args.substeps, period), Held(n, period)
     friction = plant.friction_params()
     state = LoopState(ref.q[0].clone(), ref.qd[0].clone(), {})

@@ -24,7 +24,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fnn_torch.config import ConfigError, build_experiment, validate, validate_evaluate
+from fnn_torch.run.config import ConfigError, build_experiment, validate, validate_evaluate
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -194,7 +194,7 @@ def test_unwritable_run_dir_is_one_line(tmp_path):
 def test_a_real_bug_keeps_its_traceback(tmp_path):
     """Only user errors are shortened: an exception of another kind still prints its traceback."""
     script = tmp_path / "bug.py"
-    script.write_text("from fnn_torch.cli import run_cli\n\n"
+    script.write_text("from fnn_torch.run.cli import run_cli\n\n"
                       "def main():\n    raise KeyError('a bug')\n\nrun_cli(main)\n")
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=TIMEOUT)
     assert proc.returncode != 0 and "Traceback" in proc.stderr and "KeyError: 'a bug'" in proc.stderr, proc.stderr

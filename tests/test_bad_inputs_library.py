@@ -27,16 +27,16 @@ import pytest
 import torch
 
 from fnn_torch import PID, Plant, load_robot
-from fnn_torch.checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
-from fnn_torch.controllers import Controller, TunablePID
-from fnn_torch.evaluation import Scenario, evaluate_scenario, finished_controllers, format_table, robustness_grid
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.fuzzy_pid import FuzzyGainPID
-from fnn_torch.reference import sine, time_grid
-from fnn_torch.rollout import SimulationError, simulate
-from fnn_torch.serialization import CONTROLLER_KINDS, MODEL_ARGS, controller_from_dict, controller_to_dict
-from fnn_torch.training import PARAMETER_LIMIT, ClosedLoopTrainer, TrainingDiverged, fit_ffnn
+from fnn_torch.control.controllers import Controller, TunablePID
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.fuzzy_pid import FuzzyGainPID
+from fnn_torch.eval.evaluation import Scenario, evaluate_scenario, finished_controllers, format_table, robustness_grid
+from fnn_torch.learn.training import PARAMETER_LIMIT, ClosedLoopTrainer, TrainingDiverged, fit_ffnn
+from fnn_torch.run.checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
+from fnn_torch.run.serialization import CONTROLLER_KINDS, MODEL_ARGS, controller_from_dict, controller_to_dict
+from fnn_torch.sim.reference import sine, time_grid
+from fnn_torch.sim.rollout import SimulationError, simulate
 
 F64 = torch.float64
 REPO = Path(__file__).resolve().parents[1]
@@ -337,7 +337,7 @@ def test_save_fsyncs_the_directory(tmp_path, monkeypatch):
 
 _KILLED_MID_WRITE = """
 import os, signal, sys, torch
-from fnn_torch.checkpoint import save_checkpoint
+from fnn_torch.run.checkpoint import save_checkpoint
 def dies(obj, f, *args, **kwargs):
     f.write(b"PK partial")
     f.flush()

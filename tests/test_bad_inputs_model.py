@@ -21,7 +21,7 @@ import torch
 
 from fnn_torch import dynamics as D
 from fnn_torch import load_robot
-from fnn_torch.actuators import ServoLoop
+from fnn_torch.model.actuators import ServoLoop
 
 sys.path.insert(0, str(Path(__file__).parent))
 from urdf_gen import random_chain_urdf, write_urdf  # noqa: E402

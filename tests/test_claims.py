@@ -1,4 +1,4 @@
-"""fnn_torch.claims: each claim's quantity and verdict on synthetic per-seed results with known answers."""
+"""fnn_torch.eval.claims: each claim's quantity and verdict on synthetic per-seed results with known answers."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import math
 import pytest
 from scipy import stats
 
-from fnn_torch.claims import CLAIMS, format_claims, judge, main, paper_claims, runs_by_scenario
-from fnn_torch.statistics import Interval
+from fnn_torch.eval.claims import CLAIMS, format_claims, judge, main, paper_claims, runs_by_scenario
+from fnn_torch.eval.statistics import Interval
 
 
 def _result(scenario: str, controllers: dict, **extra) -> dict:

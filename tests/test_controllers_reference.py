@@ -28,11 +28,11 @@ import torch
 
 from fnn_torch import dynamics as D
 from fnn_torch import load_robot
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import PID, ComputedTorque, Controller, integrate_error
-from fnn_torch.plant import Plant
-from fnn_torch.reference import Reference, concat_batch, sine, step, time_grid
-from fnn_torch.rollout import simulate
+from fnn_torch.control.controllers import PID, ComputedTorque, Controller, integrate_error
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.sim.plant import Plant
+from fnn_torch.sim.reference import Reference, concat_batch, sine, step, time_grid
+from fnn_torch.sim.rollout import simulate
 
 F64 = torch.float64
 CDT = 2e-3  # control period (ZOH), s

@@ -1,4 +1,4 @@
-"""Rigid-body dynamics of :mod:`fnn_torch.dynamics`: closed forms, identities, batching, dtypes,
+"""Rigid-body dynamics of :mod:`fnn_torch.model.dynamics`: closed forms, identities, batching, dtypes,
 batched parameters, gradients and input validation.
 
 Robots: the built-in ``two_link`` (closed forms in its URDF header) and ``puma560``, plus a small

@@ -1,4 +1,4 @@
-"""fnn_torch.dynamics against Pinocchio, built from the very same URDF file, in float64.
+"""fnn_torch.model.dynamics against Pinocchio, built from the very same URDF file, in float64.
 
 Robots: the three built-ins and random URDFs from :mod:`urdf_gen` (serial chains and two-armed
 trees with unaligned revolute / continuous / prismatic joints, fixed joints, massless links, full

@@ -31,7 +31,7 @@ import torch
 import yaml
 
 from fnn_torch import load_robot
-from fnn_torch.checkpoint import CheckpointError, load_checkpoint
+from fnn_torch.run.checkpoint import CheckpointError, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 CONTROLLERS = ["fnn", "pid", "fgs_pid", "ctc", "mrgs", "ffnn_pid", "ffnn"]

@@ -23,7 +23,7 @@ from omegaconf import OmegaConf
 from scipy import stats as scipy_stats
 from test_evaluate import DOF, REPO, Evaluations, describe, failed, load_json, run_script, succeeded
 
-from fnn_torch.config import ConfigError, validate_evaluate
+from fnn_torch.run.config import ConfigError, validate_evaluate
 
 SEEDS = (0, 1, 2)
 MAIN = "fnn"  # the runs' controller

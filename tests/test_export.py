@@ -1,4 +1,4 @@
-"""The exported controller (fnn_torch.export) against the torch controller it came from.
+"""The exported controller (fnn_torch.run.export) against the torch controller it came from.
 
 Each exported step (NumPy and numba) replays the measurements and references a torch controller saw
 over a 10 s closed loop and must give the same u at every control step, to 1e-12 of u's scale (float64),
@@ -23,19 +23,19 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
 import fnn_torch
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.checkpoint import save_checkpoint
-from fnn_torch.config import ConfigError
-from fnn_torch.controllers import ComputedTorque, TorqueToServo, TunablePID
-from fnn_torch.export import ExportError, export_controller, export_run, load_exported
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.fuzzy_pid import FuzzyGainPID
-from fnn_torch.plant import make_plant
-from fnn_torch.proposed import FNNController, NoFeedback
-from fnn_torch.reference import multisine, time_grid
-from fnn_torch.rollout import simulate
-from fnn_torch.serialization import controller_to_dict
+from fnn_torch.control.controllers import ComputedTorque, TorqueToServo, TunablePID
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.fuzzy_pid import FuzzyGainPID
+from fnn_torch.control.proposed import FNNController, NoFeedback
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.run.checkpoint import save_checkpoint
+from fnn_torch.run.config import ConfigError
+from fnn_torch.run.export import ExportError, export_controller, export_run, load_exported
+from fnn_torch.run.serialization import controller_to_dict
+from fnn_torch.sim.plant import make_plant
+from fnn_torch.sim.reference import multisine, time_grid
+from fnn_torch.sim.rollout import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"

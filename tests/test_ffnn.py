@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from fnn_torch import PID, dynamics, load_robot, make_plant, simulate
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.ffnn import FFNN
-from fnn_torch.reference import random_smooth, time_grid
-from fnn_torch.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.sim.reference import random_smooth, time_grid
 
 F64 = torch.float64
 J_ONE_LINK = 0.149  # kg m², Table 2 / one_link.urdf
@@ -246,7 +246,7 @@ def test_bad_arguments_raise(kwargs, message):
 
 def test_output_bias_recovers_a_constant_offset():
     """bias=True: u = c·[r, ṙ, r̈] + b is fitted exactly (the offset carries gravity at a working point)."""
-    from fnn_torch.training import fit_ffnn
+    from fnn_torch.learn.training import fit_ffnn
 
     torch.manual_seed(0)
     r, rd, rdd = (torch.randn(2048, 1, dtype=torch.float64) for _ in range(3))

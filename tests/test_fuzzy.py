@@ -16,10 +16,10 @@ import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from fnn_torch.controllers import PID
-from fnn_torch.figures import plot_control_surface, plot_gain_maps, plot_membership_functions
-from fnn_torch.fuzzy import FNGS, MEMBERSHIP_FUNCTIONS, TABLE1_RULES, rule_masks
-from fnn_torch.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.control.controllers import PID
+from fnn_torch.control.fuzzy import FNGS, MEMBERSHIP_FUNCTIONS, TABLE1_RULES, rule_masks
+from fnn_torch.eval.figures import plot_control_surface, plot_gain_maps, plot_membership_functions
+from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
 
 F64 = torch.float64
 FAMILIES = sorted(MEMBERSHIP_FUNCTIONS)

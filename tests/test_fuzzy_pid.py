@@ -1,4 +1,4 @@
-"""Fuzzy gain-scheduled PID (``fnn_torch.fuzzy_pid``, Zhao, Tomizuka & Isaka 1993) in float64.
+"""Fuzzy gain-scheduled PID (``fnn_torch.control.fuzzy_pid``, Zhao, Tomizuka & Isaka 1993) in float64.
 
 * The rule tables, transcribed here a second time in the paper's grid layout: on each of the 49
   rule centres the scheduled K_p', K_d' and α are the table entries (singleton defuzzification:
@@ -33,13 +33,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fnn_torch import dynamics, load_robot
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import PID, TunablePID
-from fnn_torch.fuzzy_pid import FuzzyGainPID, build_fgs_pid
-from fnn_torch.plant import make_plant
-from fnn_torch.reference import sine, time_grid
-from fnn_torch.rollout import simulate
-from fnn_torch.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.control.controllers import PID, TunablePID
+from fnn_torch.control.fuzzy_pid import FuzzyGainPID, build_fgs_pid
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.sim.plant import make_plant
+from fnn_torch.sim.reference import sine, time_grid
+from fnn_torch.sim.rollout import simulate
 
 F64 = torch.float64
 CONF = Path(__file__).resolve().parents[1] / "conf"

@@ -17,9 +17,8 @@ import pytest
 import torch
 
 from fnn_torch import dynamics, load_robot, make_plant
-from fnn_torch.config import robot_dir_name
-from fnn_torch.controllers import PID, ComputedTorque
-from fnn_torch.evaluation import (
+from fnn_torch.control.controllers import PID, ComputedTorque
+from fnn_torch.eval.evaluation import (
     Scenario,
     check_limits,
     evaluate_scenario,
@@ -30,7 +29,8 @@ from fnn_torch.evaluation import (
     status,
     verdict,
 )
-from fnn_torch.rundir import removed_if_left_empty
+from fnn_torch.run.config import robot_dir_name
+from fnn_torch.run.rundir import removed_if_left_empty
 
 F64 = torch.float64
 
@@ -163,7 +163,7 @@ def test_locking_works_from_the_command_line(override):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from fnn_torch.config import build_experiment, validate
+    from fnn_torch.run.config import build_experiment, validate
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):

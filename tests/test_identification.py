@@ -1,4 +1,4 @@
-"""Identification of the nominal model from logs (issue 13 items 2 and 6): fnn_torch.identification, identify.py.
+"""Identification of the nominal model from logs (issue 13 items 2 and 6): fnn_torch.learn.identification, identify.py.
 
 The logs are simulated from a known arm: the two_link URDF as the prior (with geared-arm friction
 in its YAML: F_v = 0.2 N m s/rad, F_c = 0.5 N m, F_s = 0.8 N m), the true arm's masses, COMs,
@@ -33,15 +33,15 @@ import torch
 import yaml
 
 from fnn_torch import dynamics, load_robot
-from fnn_torch import identification as ident
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import ComputedTorque, TorqueToServo
-from fnn_torch.friction import FrictionParams, friction_torque
-from fnn_torch.logs import load_logs, record_log, write_log
-from fnn_torch.plant import Plant
-from fnn_torch.reference import multisine, time_grid
-from fnn_torch.rollout import simulate
+from fnn_torch.control.controllers import ComputedTorque, TorqueToServo
+from fnn_torch.learn import identification as ident
+from fnn_torch.learn.logs import load_logs, record_log, write_log
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.model.friction import FrictionParams, friction_torque
 from fnn_torch.schema import ConfigError
+from fnn_torch.sim.plant import Plant
+from fnn_torch.sim.reference import multisine, time_grid
+from fnn_torch.sim.rollout import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 NOISE = math.radians(0.05)  # rad, encoder noise (std)
@@ -152,7 +152,7 @@ def test_regressor_times_parameters_is_the_rnea_plus_friction(name, law):
 
 
 def test_acceleration_kernel_reproduces_the_savitzky_golay_second_derivative():
-    from fnn_torch.logs import savgol_coefficients
+    from fnn_torch.learn.logs import savgol_coefficients
 
     K = ident.acceleration_kernel(WINDOW, ORDER)
     c2 = savgol_coefficients(WINDOW, ORDER, 2)
@@ -228,8 +228,8 @@ def test_puma560_base_parameters_within_5_percent(tmp_path):
     """A 6-joint arm: no single link inertial is identifiable, but the base parameters are (2 runs × 12 s,
     inertials 1.2× and friction 1.3× the URDF's, 0.05° noise). Measured: 26 of 52 claimed, inertial
     combinations within 2.6 % (3 runs; README)."""
-    from fnn_torch.plant import randomize_plant
-    from fnn_torch.reference import random_smooth
+    from fnn_torch.sim.plant import randomize_plant
+    from fnn_torch.sim.reference import random_smooth
 
     prior = load_robot("puma560")
     plant = Plant(prior, mode="torque", sensor_noise=NOISE)
@@ -360,7 +360,7 @@ def test_train_build_experiment_accepts_the_identified_model(identified, arm_dir
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from fnn_torch.config import build_experiment, validate
+    from fnn_torch.run.config import build_experiment, validate
 
     urdf = ident.write_identified(identified["torque"].robot, tmp_path, arm_dir / "arm.urdf", stem="arm")
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):

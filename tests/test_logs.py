@@ -26,14 +26,23 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from scipy.signal import savgol_filter
 
-from fnn_torch.checkpoint import load_checkpoint
-from fnn_torch.config import ConfigError, build_experiment, validate
-from fnn_torch.controllers import PID
-from fnn_torch.logs import LogError, LogRun, load_logs, record_log, samples, savgol_coefficients, smooth, write_log
-from fnn_torch.reference import make_reference, time_grid
-from fnn_torch.registry import build_ffnn
-from fnn_torch.stages import _model_samples, log_samples
-from fnn_torch.training import fit_ffnn
+from fnn_torch.control.controllers import PID
+from fnn_torch.control.registry import build_ffnn
+from fnn_torch.learn.logs import (
+    LogError,
+    LogRun,
+    load_logs,
+    record_log,
+    samples,
+    savgol_coefficients,
+    smooth,
+    write_log,
+)
+from fnn_torch.learn.training import fit_ffnn
+from fnn_torch.run.checkpoint import load_checkpoint
+from fnn_torch.run.config import ConfigError, build_experiment, validate
+from fnn_torch.run.stages import _model_samples, log_samples
+from fnn_torch.sim.reference import make_reference, time_grid
 
 REPO = Path(__file__).resolve().parents[1]
 NOISE = math.radians(0.05)  # the 0.05° encoder noise, rad
@@ -310,9 +319,9 @@ def test_data_config_rule():
 
 
 def test_plant_saturated_in_both_modes():
-    from fnn_torch.actuators import ServoLoop
-    from fnn_torch.plant import make_plant
-    from fnn_torch.robot import load_robot
+    from fnn_torch.model.actuators import ServoLoop
+    from fnn_torch.model.robot import load_robot
+    from fnn_torch.sim.plant import make_plant
 
     robot = load_robot("one_link")  # torque limit 9.6 N m, K_tau 0.8 N m/V, V_c 12 V
     torque = make_plant(robot, mode="torque")

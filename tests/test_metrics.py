@@ -1,4 +1,4 @@
-"""``fnn_torch.metrics`` against closed forms (float64, pure tensors, fast).
+"""``fnn_torch.eval.metrics`` against closed forms (float64, pure tensors, fast).
 
 * Step metrics on the analytic unit step response of an underdamped second-order system,
   y(t) = 1 − e^{−ζωt}(cos ω_d t + ζ/√(1−ζ²) sin ω_d t), sampled every 0.1 ms: overshoot against
@@ -33,7 +33,7 @@ import math
 import pytest
 import torch
 
-from fnn_torch import metrics
+from fnn_torch.eval import metrics
 
 DT = 1e-4  # s, sample period of the analytic responses
 OMEGA = 3.0  # rad/s, natural frequency of the second-order system

@@ -1,6 +1,6 @@
 """Mimic joints (URDF ``<mimic>``) modeled exactly, against Pinocchio's own mimic models.
 
-Convention (``fnn_torch.robot``): a mimic joint follows its master, ``q_i = m q_master + o``; the
+Convention (``fnn_torch.model.robot``): a mimic joint follows its master, ``q_i = m q_master + o``; the
 model's coordinates are the independent joints; the dynamics are the full tree's projected with
 the constant Jacobian J of ``q_full = J q + o``: ``τ = Jᵀ τ_full``, ``M = Jᵀ M_full J``.
 
@@ -41,7 +41,7 @@ import torch
 
 import fnn_torch
 from fnn_torch import dynamics as D
-from fnn_torch.robot import ActuatorFileWarning, load_robot, robot_from_urdf
+from fnn_torch.model.robot import ActuatorFileWarning, load_robot, robot_from_urdf
 
 sys.path.insert(0, str(Path(__file__).parent))
 from urdf_gen import (  # noqa: E402
@@ -447,7 +447,7 @@ def test_simulate_a_mimic_robot(twin):
     plant = fnn_torch.Plant(robot=robot)
     ctrl = fnn_torch.ComputedTorque(robot, kp=100.0, ki=10.0, dt=0.002)
     t = torch.arange(20, dtype=F64) * 0.002
-    ref = fnn_torch.reference.sine(t, batch=2, dof=robot.dof, amplitude=0.01, omega=1.0)
+    ref = fnn_torch.sim.reference.sine(t, batch=2, dof=robot.dof, amplitude=0.01, omega=1.0)
     traj = fnn_torch.simulate(plant, ctrl, ref, dt=0.001, control_dt=0.002)
     assert traj.q.shape == (20, 2, robot.dof) and bool(torch.isfinite(traj.q).all())
     assert float((traj.q - ref.q).abs().max()) < 1e-4  # computed torque on the exact model tracks

@@ -16,14 +16,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import fnn_torch
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import PID, derivative_flip_limit
-from fnn_torch.evaluation import Scenario, convergence_step, evaluate_scenario
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.metrics import nyquist_energy
-from fnn_torch.plant import make_plant
-from fnn_torch.reference import make_reference, time_grid
-from fnn_torch.rollout import LoopState, StepInputs, Timing, control_step, spectral_radii, step_jacobian
+from fnn_torch.control.controllers import PID, derivative_flip_limit
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.eval.evaluation import Scenario, convergence_step, evaluate_scenario
+from fnn_torch.eval.metrics import nyquist_energy
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.sim.plant import make_plant
+from fnn_torch.sim.reference import make_reference, time_grid
+from fnn_torch.sim.rollout import LoopState, StepInputs, Timing, control_step, spectral_radii, step_jacobian
 
 T_C = 2e-3  # s, the paper's control period
 
@@ -199,9 +199,9 @@ def test_evaluation_flags_an_unconverged_integrator(servo_plant):
 
 def test_capped_gains_survive_a_checkpoint_round_trip():
     """A capped controller rebuilt from its dict has the same effective gains (the cap is in its model_args)."""
-    from fnn_torch.controllers import TunablePID
-    from fnn_torch.fuzzy_pid import FuzzyGainPID
-    from fnn_torch.serialization import controller_from_dict, controller_to_dict
+    from fnn_torch.control.controllers import TunablePID
+    from fnn_torch.control.fuzzy_pid import FuzzyGainPID
+    from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
 
     pid = TunablePID([5.0, 4.0], [15.0, 12.0], [0.17, 0.1], dt=T_C, kd_max=0.174)
     fgs = FuzzyGainPID((2.0, 3.0), (0.05, 0.15), dof=2, dt=T_C, kd_max=0.174)

@@ -1,4 +1,4 @@
-"""The optimal row (``fnn_torch.optimal``) and its place in the tables (``fnn_torch.evaluation``).
+"""The optimal row (``fnn_torch.eval.optimal``) and its place in the tables (``fnn_torch.eval.evaluation``).
 
 * Flat warm start on the linear servo (one_link, no friction, no gravity): J q̈ + k_v q̇ + k_p q = k_p u
   (eq. 9); the held inverse of eq. 10 leaves only the zero-order-hold error, bounded in closed form
@@ -29,16 +29,16 @@ import pytest
 import torch
 
 from fnn_torch import load_robot, make_plant, make_reference, simulate, time_grid
-from fnn_torch.controllers import PID
-from fnn_torch.evaluation import (
+from fnn_torch.control.controllers import PID
+from fnn_torch.eval.evaluation import (
     Scenario,
     evaluate_scenario,
     finished_controllers,
     format_table,
     verdict,
 )
-from fnn_torch.optimal import OpenLoop, _box_lq, flat_input, input_box, optimal_input
-from fnn_torch.training import ffnn_targets
+from fnn_torch.eval.optimal import OpenLoop, _box_lq, flat_input, input_box, optimal_input
+from fnn_torch.learn.training import ffnn_targets
 
 F64 = torch.float64
 TC = 2e-3  # s, control period
@@ -334,8 +334,8 @@ def test_the_optimal_row_never_wins_the_verdict_even_when_every_controller_lost(
 
 def test_a_diverged_optimal_row_is_reported_not_ranked(monkeypatch):
     """When the optimisation diverges, the row says so (like a diverged controller) and the verdict is silent on it."""
-    import fnn_torch.evaluation as evaluation
-    from fnn_torch.rollout import SimulationError
+    import fnn_torch.eval.evaluation as evaluation
+    from fnn_torch.sim.rollout import SimulationError
 
     def diverge(*args, **kwargs):
         raise SimulationError("plant state became non-finite during control step 3", step=3)

@@ -7,7 +7,7 @@ holds about 66 N·m of gravity stretched out. Checked here:
 * it loads as shipped and its dynamics equal Pinocchio's (built from the same file) to 1e-12;
 * trained without an actuator YAML, the loader warns naming the fix, and the table marks every
   controller lost and saturated (12 N·m of servo torque cannot hold the shoulder), with no winner;
-* after ``python -m fnn_torch.actuators`` sizes a YAML from the arm, the same smoke run tracks:
+* after ``python -m fnn_torch.model.actuators`` sizes a YAML from the arm, the same smoke run tracks:
   no joint of the proposed controller, computed torque or MRGS is lost or saturated.
 """
 
@@ -51,7 +51,7 @@ def arm_dir(tmp_path_factory) -> Path:
 
 def test_the_example_arm_matches_pinocchio(tmp_path):
     shutil.copy(ARM, tmp_path / ARM.name)  # alone (a user may have written heavy6.yaml beside the example)
-    with pytest.warns(UserWarning, match="python -m fnn_torch.actuators"):
+    with pytest.warns(UserWarning, match="python -m fnn_torch.model.actuators"):
         robot = load_robot(tmp_path / ARM.name)
     model = pin.buildModelFromUrdf(str(ARM))
     data = model.createData()
@@ -75,7 +75,7 @@ def test_the_example_arm_matches_pinocchio(tmp_path):
 def test_without_actuator_yaml_every_controller_loses_and_the_table_says_so(arm_dir):
     proc = run("train.py", *SMOKE, f"robot.name={arm_dir / 'heavy6.urdf'}", f"hydra.run.dir={arm_dir / 'no_yaml'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "python -m fnn_torch.actuators" in proc.stderr, "no warning about the missing actuator YAML"
+    assert "python -m fnn_torch.model.actuators" in proc.stderr, "no warning about the missing actuator YAML"
     states = statuses(proc.stdout)
     assert set(states) == {"fnn", "pid", "fgs_pid", "ctc", "mrgs", "ffnn_pid", "ffnn"}, proc.stdout[-3000:]
     assert all("lost j1" in s and "saturated" in s for s in states.values()), states
@@ -84,11 +84,11 @@ def test_without_actuator_yaml_every_controller_loses_and_the_table_says_so(arm_
 
 
 def test_with_the_sized_yaml_no_joint_is_lost(arm_dir):
-    sized = run("-m", "fnn_torch.actuators", str(arm_dir / "heavy6.urdf"))
+    sized = run("-m", "fnn_torch.model.actuators", str(arm_dir / "heavy6.urdf"))
     assert sized.returncode == 0 and (arm_dir / "heavy6.yaml").is_file(), sized.stderr
     proc = run("train.py", *SMOKE, f"robot.name={arm_dir / 'heavy6.urdf'}", f"hydra.run.dir={arm_dir / 'sized'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "fnn_torch.actuators" not in proc.stderr  # the YAML is found now
+    assert "fnn_torch.model.actuators" not in proc.stderr  # the YAML is found now
     states = statuses(proc.stdout)
     for name in ("fnn", "ctc", "mrgs"):  # the PID after 3 smoke epochs may still lose a joint; these must not
         assert states[name] == "ok", states

@@ -18,10 +18,10 @@ import torch
 
 from fnn_torch import dynamics as D
 from fnn_torch import load_robot
-from fnn_torch.actuators import ServoLoop, deadzone
-from fnn_torch.disturbance import DISTURBANCES, Disturbance, band_limited_noise, sinusoid, step
-from fnn_torch.friction import FRICTION_MODELS, FrictionParams, check_friction_models, friction_torque
-from fnn_torch.plant import Plant, PlantRandomization, make_plant, randomize_plant
+from fnn_torch.model.actuators import ServoLoop, deadzone
+from fnn_torch.model.friction import FRICTION_MODELS, FrictionParams, check_friction_models, friction_torque
+from fnn_torch.sim.disturbance import DISTURBANCES, Disturbance, band_limited_noise, sinusoid, step
+from fnn_torch.sim.plant import Plant, PlantRandomization, make_plant, randomize_plant
 
 F64 = torch.float64
 

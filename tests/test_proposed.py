@@ -14,13 +14,13 @@ import torch
 from torch import nn
 
 from fnn_torch import dynamics, load_robot, make_plant, simulate
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import PID, ModelReferencedGS, TunablePID
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.proposed import FNNController
-from fnn_torch.reference import concat_batch, sine, time_grid
-from fnn_torch.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.control.controllers import PID, ModelReferencedGS, TunablePID
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.proposed import FNNController
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
+from fnn_torch.sim.reference import concat_batch, sine, time_grid
 
 F64 = torch.float64
 A = math.radians(1.0)  # paper: 1° sine at 1 rad/s

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fnn_torch.reference import (
+from fnn_torch.sim.reference import (
     REFERENCES,
     Reference,
     chirp,

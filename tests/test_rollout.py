@@ -1,4 +1,4 @@
-"""Closed-loop rollout (``fnn_torch.rollout.simulate``) in float64.
+"""Closed-loop rollout (``fnn_torch.sim.rollout.simulate``) in float64.
 
 * Passive arm (τ = 0, no friction): energy conservation of RK4 (relative drift < 1e-6), bounded
   energy error of semi-implicit Euler against the linear drift of explicit Euler.
@@ -33,12 +33,12 @@ import torch
 
 from fnn_torch import dynamics as D
 from fnn_torch import load_robot
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import PID, Controller
-from fnn_torch.disturbance import Disturbance
-from fnn_torch.plant import Plant, PlantRandomization, randomize_plant
-from fnn_torch.reference import Reference, concat_batch, sine, step, time_grid
-from fnn_torch.rollout import SimulationError, Trajectory, simulate
+from fnn_torch.control.controllers import PID, Controller
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.sim.disturbance import Disturbance
+from fnn_torch.sim.plant import Plant, PlantRandomization, randomize_plant
+from fnn_torch.sim.reference import Reference, concat_batch, sine, step, time_grid
+from fnn_torch.sim.rollout import SimulationError, Trajectory, simulate
 
 F64 = torch.float64
 HANG = -math.pi / 2  # two_link hanging straight down (links along -z)
@@ -732,7 +732,7 @@ def _bad_cases(robot):
         ("dt zero", dict(dt=0.0), "integration step dt must be a positive number of seconds, got 0.0"),
         ("dt nan", dict(dt=math.nan), "integration step dt must be a positive number"),
         ("not a reference", dict(reference=(ref.q, ref.qd, ref.qdd)),
-         "reference must be a fnn_torch.reference.Reference, got tuple"),
+         "reference must be a fnn_torch.sim.reference.Reference, got tuple"),
         ("reference dtype", dict(reference=ref.to(dtype=torch.float32)),
          "reference is torch.float32 on cpu but the plant is torch.float64"),
         ("plant batch", dict(plant=randomize_plant(plant, 3, randomization=PlantRandomization(payload=(0.0, 1.0)))),

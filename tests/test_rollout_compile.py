@@ -17,15 +17,16 @@ import warnings
 import pytest
 import torch
 
-from fnn_torch import load_robot, rollout
-from fnn_torch.controllers import ComputedTorque, TunablePID
-from fnn_torch.disturbance import Disturbance
-from fnn_torch.ffnn import FFNN
-from fnn_torch.fuzzy import FNGS
-from fnn_torch.plant import Plant, PlantRandomization, make_plant, randomize_plant
-from fnn_torch.proposed import FNNController
-from fnn_torch.reference import random_smooth, sine, time_grid
-from fnn_torch.rollout import (
+from fnn_torch import load_robot
+from fnn_torch.control.controllers import ComputedTorque, TunablePID
+from fnn_torch.control.ffnn import FFNN
+from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.proposed import FNNController
+from fnn_torch.sim import rollout
+from fnn_torch.sim.disturbance import Disturbance
+from fnn_torch.sim.plant import Plant, PlantRandomization, make_plant, randomize_plant
+from fnn_torch.sim.reference import random_smooth, sine, time_grid
+from fnn_torch.sim.rollout import (
     LoopState,
     StepInputs,
     Timing,

@@ -33,7 +33,7 @@ SMOKE = ("trainer=smoke", "seed=0", "trainer.save_every=1")
 KILLER = textwrap.dedent("""
     # Ends the process at the N-th checkpoint write: FNN_KILL_AT=N, FNN_KILL_HOW=midwrite|after.
     import os
-    import fnn_torch.checkpoint as ckpt
+    import fnn_torch.run.checkpoint as ckpt
 
     _n, _at, _how = [0], int(os.environ["FNN_KILL_AT"]), os.environ["FNN_KILL_HOW"]
     _save = ckpt.torch.save
@@ -188,8 +188,8 @@ def test_zero_fngs_epochs_writes_the_untrained_fngs(tmp_path):
     assert proc.returncode == 0, report(proc)
     data = torch.load(run_dir / "checkpoints" / "fngs.pt", weights_only=True)
     assert data["train_state"]["epoch"] == 0 and data["metrics"] == {}
-    from fnn_torch.config import build_experiment, validate
-    from fnn_torch.registry import CONTROLLERS
+    from fnn_torch.control.registry import CONTROLLERS
+    from fnn_torch.run.config import build_experiment, validate
 
     exp = build_experiment(validate(data["config"]))
     _, untrained = CONTROLLERS["fnn"].build(data["config"]["controller"], exp.nominal, exp.plant, exp.control_dt, None)

@@ -1,4 +1,4 @@
-"""Actuators sized from the arm (:mod:`fnn_torch.sizing`, ``python -m fnn_torch.actuators``).
+"""Actuators sized from the arm (:mod:`fnn_torch.model.sizing`, ``python -m fnn_torch.model.actuators``).
 
 The arm: a heavy 6-axis industrial layout written here (base yaw, shoulder and elbow pitch, wrist
 roll-pitch-roll; 18 kg of links, the shoulder carrying 10 kg out to 1.1 m), every COM on the line
@@ -33,13 +33,13 @@ import yaml
 
 from fnn_torch import dynamics as D
 from fnn_torch import load_robot
-from fnn_torch.actuators import ServoLoop
-from fnn_torch.controllers import ComputedTorque, TorqueToServo
-from fnn_torch.plant import make_plant
-from fnn_torch.reference import Reference
-from fnn_torch.robot import robot_from_urdf
-from fnn_torch.rollout import simulate
-from fnn_torch.sizing import ACCELERATION, ARMATURE_FRACTION, MARGIN, size_actuators, write_actuator_yaml
+from fnn_torch.control.controllers import ComputedTorque, TorqueToServo
+from fnn_torch.model.actuators import ServoLoop
+from fnn_torch.model.robot import robot_from_urdf
+from fnn_torch.model.sizing import ACCELERATION, ARMATURE_FRACTION, MARGIN, size_actuators, write_actuator_yaml
+from fnn_torch.sim.plant import make_plant
+from fnn_torch.sim.reference import Reference
+from fnn_torch.sim.rollout import simulate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from urdf_gen import random_chain_urdf, write_urdf  # noqa: E402
@@ -347,7 +347,7 @@ def test_bad_paths_one_line(tmp_path, case, match):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "fnn_torch.actuators", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "fnn_torch.model.actuators", *map(str, args)], capture_output=True,
                           text=True)
 
 
@@ -369,7 +369,7 @@ def test_command_line(tmp_path):
 @pytest.mark.parametrize("argv", [["{tmp}/nowhere.urdf"], ["{arm}", "--margin", "0.5"], ["{arm}", "--margin", "two"],
                                   [], ["{arm}", "--out", "{tmp}/arm.urdf"], ["{arm}", "--bogus"]])
 def test_command_line_errors_one_line(tmp_path, capsys, argv):
-    from fnn_torch.sizing import main
+    from fnn_torch.model.sizing import main
 
     arm = tmp_path / "heavy_arm.urdf"
     arm.write_text(heavy_arm_urdf())

@@ -1,4 +1,4 @@
-"""``fnn_torch.statistics`` against scipy, closed forms and simulation.
+"""``fnn_torch.eval.statistics`` against scipy, closed forms and simulation.
 
 * the t quantile and CDF (own incomplete-beta code, no scipy at run time) against
   ``scipy.stats.t`` for dof 1..200, and the closed forms of dof 1 and 2;
@@ -18,7 +18,7 @@ import statistics as stdlib
 import pytest
 from scipy import stats as scipy_stats
 
-from fnn_torch.statistics import (
+from fnn_torch.eval.statistics import (
     OPTIMAL,
     Interval,
     aggregate_runs,

@@ -1,6 +1,6 @@
 """End-to-end tests of ``python train.py`` and its contracts (SPEC §1, §6, §7).
 
-* every config file composes with Hydra and passes ``fnn_torch.config.validate``; every field of
+* every config file composes with Hydra and passes ``fnn_torch.run.config.validate``; every field of
   every YAML file carries a one-line comment;
 * a smoke training run (one, shared by several tests) exits 0, prints the evaluation table and
   writes ``.hydra/``, ``eval.md``, ``checkpoints/{ffnn,fngs,pid,last}.pt`` (plain data, loadable
@@ -36,9 +36,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
 import fnn_torch
-from fnn_torch.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
-from fnn_torch.config import ConfigError, validate, validate_evaluate
-from fnn_torch.serialization import controller_from_dict
+from fnn_torch.run.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
+from fnn_torch.run.config import ConfigError, validate, validate_evaluate
+from fnn_torch.run.serialization import controller_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"

@@ -25,7 +25,7 @@ import torch
 
 import fnn_torch
 from fnn_torch import dynamics as D
-from fnn_torch.robot import _ACTUATOR_KEYS, ActuatorFileWarning, load_robot, robot_from_urdf
+from fnn_torch.model.robot import _ACTUATOR_KEYS, ActuatorFileWarning, load_robot, robot_from_urdf
 
 sys.path.insert(0, str(Path(__file__).parent))
 from urdf_gen import ErrorLog, PinTwin, floating_to_fixed, independent_joint_names, shipped_arm_urdf, write_urdf  # noqa: E402
@@ -260,7 +260,7 @@ def test_missing_actuator_yaml_warns_once_naming_the_defaults_and_the_fix(tmp_pa
     message = str(caught[0].message)
     for part in (f"no actuator file {path.with_suffix('.yaml')} beside the URDF", "gear ratio 1",
                  "no rotor inertia (armature 0)", "motor constant 1 N m/V", "no friction (viscous, Coulomb and "
-                 "static 0)", "no torque or voltage limits", f"`python -m fnn_torch.actuators {path}`"):
+                 "static 0)", "no torque or voltage limits", f"`python -m fnn_torch.model.actuators {path}`"):
         assert part in message, (part, message)
     # ... and these are the defaults really assumed
     a = robot.actuators

@@ -3,7 +3,7 @@
 It carries what real published URDFs carry and the dynamics do not need: an encoding declaration,
 materials (one with a texture without a file name), visual and collision meshes under
 ``package://`` URIs, ``<transmission>`` elements (one without ``<type>``), ``<gazebo>`` tags and
-a fixed tool flange. No actuator YAML is shipped with it: ``python -m fnn_torch.actuators`` sizes
+a fixed tool flange. No actuator YAML is shipped with it: ``python -m fnn_torch.model.actuators`` sizes
 one from the model. The shoulder holds about 60 N·m of gravity with the arm stretched out.
 
     python tools/make_example_arm.py

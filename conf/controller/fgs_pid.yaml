@@ -1,4 +1,4 @@
-# Fuzzy gain scheduling of PID (Zhao, Tomizuka & Isaka, IEEE Trans. SMC 1993), fnn_torch.fuzzy_pid:
+# Fuzzy gain scheduling of PID (Zhao, Tomizuka & Isaka, IEEE Trans. SMC 1993), fnn_torch.control.fuzzy_pid:
 # 49 rules on e and e_dot schedule K_p in [kp_min, kp_max], K_d in [kd_min, kd_max] and alpha in [2, 5],
 # K_i = K_p^2 / (alpha K_d). The ranges and e_M, e_dot_M are learnable (w^2), tuned like the PID baseline.
 name: fgs_pid               # controller type (fnn, pid, ctc, mrgs, ffnn_pid, fgs_pid)

@@ -1,5 +1,5 @@
 mode: torque            # u is a joint torque command (N m), saturated at the YAML torque_limit
-friction: [viscous, coulomb]  # models from fnn_torch.friction.FRICTION_MODELS
+friction: [viscous, coulomb]  # models from fnn_torch.model.friction.FRICTION_MODELS
 friction_eps: 0.02      # rad/s, smooth-sign width of Coulomb friction
 stribeck_velocity: 0.05 # rad/s, decay velocity of static friction
 servo: {kp: 10.0, ka: 1.2, kv: 2.5, voltage_limit: 12.0}  # unused in torque mode

@@ -3,8 +3,8 @@ ffnn_samples: 8192      # stage 1 samples (r, r_dot, r_ddot) drawn from random s
 ffnn_reference: {kind: random_smooth, amplitude: 0.3, bandwidth: 1.5, n_components: 6}  # rad, Hz
 horizon: 1.0            # s, stage 2 rollout length (truncated BPTT: trainer.truncate_every)
 batch: 24               # references (and randomized plants) per stage-2 epoch: 12 of each family
-reference:              # the scenario families, never the evaluation references (fnn_torch.reference.scenario_mix)
-  kind: scenario_mix                      # reference generator (fnn_torch.reference.REFERENCES)
+reference:              # the scenario families, never the evaluation references (fnn_torch.sim.reference.scenario_mix)
+  kind: scenario_mix                      # reference generator (fnn_torch.sim.reference.REFERENCES)
   families: [sine, step]                  # element b is of family b % 2 (random_smooth also allowed)
   sine_amplitude: [0.0174533, 0.5235988]  # rad, log-uniform: 1 deg (case 1) to 30 deg (the experiment)
   sine_frequency: [0.1, 1.0]              # Hz, uniform (case 1 is 0.16 Hz, the experiment 1 Hz)

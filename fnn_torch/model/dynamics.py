@@ -1,4 +1,4 @@
-"""Rigid-body dynamics of a :class:`~fnn_torch.robot.RobotModel`, eq. 1 of the paper:
+"""Rigid-body dynamics of a :class:`~fnn_torch.model.robot.RobotModel`, eq. 1 of the paper:
 
     M(q) q̈ + C(q, q̇) q̇ + G(q) = τ        (rigid bodies + armature; friction is the plant's)
 
@@ -18,7 +18,7 @@ Conventions
 * Gravity enters as a fictitious base acceleration ``a_0 = (0, -g)`` (RBDA §5.3); ``g`` is
   ``robot.gravity`` (m/s², base frame, default (0, 0, -9.81)).
 * Units: SI; q in rad (revolute) or m (prismatic), τ in N m or N.
-* Mimic joints (convention in :mod:`fnn_torch.robot`): the state is the independent joints'
+* Mimic joints (convention in :mod:`fnn_torch.model.robot`): the state is the independent joints'
   (..., dof); the recursions run over the full tree (``n_bodies``) at ``q_full = J q + o``,
   ``q̇_full = J q̇``, ``q̈_full = J q̈``, and every result is projected back (virtual work):
   ``τ = Jᵀ τ_full``, ``M = Jᵀ M_full J``. The tree's ABA does not apply to coupled joints, so
@@ -26,7 +26,7 @@ Conventions
   is asked for. Which case applies is settled once, when :class:`ModelData` is built: a robot
   without mimic joints runs exactly the operations it ran before mimic support.
 
-Model and data (as in Pinocchio): the :class:`~fnn_torch.robot.RobotModel` says what the robot is
+Model and data (as in Pinocchio): the :class:`~fnn_torch.model.robot.RobotModel` says what the robot is
 and is never written to; :func:`model_data` derives the constants the algorithms need (joint
 models, spatial inertias) once per model and caches them, and every internal algorithm takes
 ``(robot, data, ...)``.

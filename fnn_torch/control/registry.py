@@ -1,0 +1,334 @@
+"""The controller registry: one entry per controller name, read by config, training, evaluation.
+
+An entry says how the controller's config section looks (a :mod:`~fnn_torch.schema` dataclass),
+how to build it, whether it uses the stage-1 FF-NN, which part stage 2 trains with which
+optimizer settings (``trainer.<trains>``), and the checkpoint file and serialization kind of
+that part. Adding a controller is one entry in :data:`CONTROLLERS`.
+
+Torque-mode PID gains are given per unit inertia and scaled by the nominal M̂_ii(0), unless the
+PID's output is itself multiplied by M̂(q) (decoupling, eq. 2).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+import torch
+from torch import nn
+
+from ..model import dynamics
+from ..model.robot import RobotModel
+from ..schema import ConfigError, at_least, boolean, non_negative, one_of, positive, rule
+from ..sim.plant import Plant
+from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID, derivative_flip_limit
+from .ffnn import FFNN, FFNN_ACTIVATIONS, FFNN_TARGETS
+from .fuzzy import FNGS, INTEGRAL_FORMS, MEMBERSHIP_FUNCTIONS
+from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
+from .proposed import FNNController, NoFeedback
+
+__all__ = ["ControllerSpec", "CONTROLLERS", "controller_spec", "build_ffnn", "build_pid", "pid_feedback",
+           "compared_controllers"]
+
+
+# -- config sections --------------------------------------------------------------------------------
+def _bound_rule(what: str):
+    return rule(lambda v: v == "auto" or (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0),
+                f"auto or a number > 0 ({what})", optional=True, default=None)
+
+
+@dataclass
+class FFNNSection:
+    hidden: int = at_least(1)
+    activation: str = one_of(FFNN_ACTIVATIONS)
+    all_joints: bool = boolean()
+    bias: bool = boolean()
+    target: str = one_of(FFNN_TARGETS)
+
+
+@dataclass
+class RuleGains:  # FN-GS consequent gains k = w² (eq. 29)
+    kp: float = non_negative()
+    ki: float = non_negative()
+    kv: float = non_negative()
+
+
+@dataclass
+class PIDGains:
+    kp: float = non_negative()
+    ki: float = non_negative()
+    kd: float = non_negative()
+
+
+@dataclass
+class RuleGainsByMode:
+    servo: RuleGains
+    torque: RuleGains
+
+
+@dataclass
+class PIDGainsByMode:
+    servo: PIDGains
+    torque: PIDGains
+
+
+@dataclass
+class FNGSSection:
+    error_scale: float = positive()
+    rate_scale: float = positive()
+    centers: list[float] = rule(lambda v: len(v) == 3 and v == sorted(v), "three increasing numbers (NB, S, PB)")
+    width: float = positive()
+    membership: str = one_of(MEMBERSHIP_FUNCTIONS)
+    use_table1: bool = boolean()
+    integral_limit: float = positive()
+    gains: RuleGainsByMode
+    # added after runs were saved without them: the defaults are what those runs had
+    integral: str = one_of(INTEGRAL_FORMS, default="positional")
+    min_width: float = positive(default=1e-3)
+    kv_max: Optional[Any] = _bound_rule("the cap of every rule's k_v")
+
+
+@dataclass
+class FNNSection:
+    name: str
+    ffnn: FFNNSection
+    fngs: FNGSSection
+    decoupling: bool
+    nominal_bias: bool
+
+
+@dataclass
+class PIDSection:
+    name: str
+    gains: PIDGainsByMode
+    integral_limit: float = positive()
+    kd_max: Optional[Any] = _bound_rule("the cap of k_d")  # added later: runs saved without it had none
+
+
+@dataclass
+class FFNNPIDSection:
+    name: str
+    ffnn: FFNNSection
+    gains: PIDGainsByMode
+    integral_limit: float = positive()
+    decoupling: bool = boolean()
+    kd_max: Optional[Any] = _bound_rule("the cap of k_d")  # added later: runs saved without it had none
+
+
+@dataclass
+class FGSGains:  # Zhao et al. 1993: K_p in [kp_min, kp_max], K_d in [kd_min, kd_max]
+    kp_min: float = non_negative()
+    kp_max: float = non_negative()
+    kd_min: float = positive()
+    kd_max: float = positive()
+
+
+@dataclass
+class FGSGainsByMode:
+    servo: FGSGains
+    torque: FGSGains
+
+
+@dataclass
+class FGSPIDSection:
+    name: str
+    gains: FGSGainsByMode
+    error_scale: float = positive()
+    rate_scale: float = positive()
+    defuzzification: str = one_of(DEFUZZIFICATIONS)
+    integral_limit: float = positive()
+    kd_max: Optional[Any] = _bound_rule("the cap of K_d")  # added later: runs saved without it had none
+
+
+@dataclass
+class FFNNOnlySection:
+    name: str
+    ffnn: FFNNSection
+
+
+@dataclass
+class CTCSection:
+    name: str
+    kp: float = non_negative()
+    ki: float = non_negative()
+    kv: Optional[float] = non_negative(optional=True)
+
+
+@dataclass
+class MRGSSection(CTCSection):
+    gravity_compensation: bool = boolean()
+
+
+# -- builders ---------------------------------------------------------------------------------------
+def build_ffnn(section: dict, dof: int, input_scale=None, output_scale=None, seed: int = 0) -> FFNN:
+    return FFNN(dof, hidden=section["hidden"], activation=section["activation"], all_joints=section["all_joints"],
+                input_scale=input_scale, output_scale=output_scale, seed=seed, bias=section["bias"])
+
+
+def build_pid(section: dict, nominal: RobotModel, mode: str, dt: float, feedback_only: bool = False,
+              servo=None) -> TunablePID:
+    """Tunable PID; torque-mode gains per unit inertia (× M̂_ii(0)) unless it feeds M̂(q). ``servo``: the plant's
+    servo loop, for ``kd_max: auto`` in servo mode (:func:`derivative_bound`)."""
+    g = section["gains"][mode]
+    gains = [torch.as_tensor(float(g[k]), dtype=torch.float64).expand(nominal.dof) for k in ("kp", "ki", "kd")]
+    if mode == "torque" and not feedback_only:
+        inertia = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).diagonal().detach()
+        gains = [k * inertia.to(torch.float64) for k in gains]
+    kd_max = derivative_bound(section.get("kd_max"), nominal, mode, dt, servo, per_inertia=not feedback_only)
+    if kd_max is not None and section.get("kd_max") == "auto":
+        gains[2] = gains[2].clamp(max=START_FRACTION * kd_max)
+    return TunablePID(*gains, dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
+                      integral_limit=section["integral_limit"], kd_max=kd_max)
+
+
+def pid_feedback(pid: TunablePID) -> TunablePID:
+    """The tuned PID's own gains as a bare feedback compensator (no position feed-forward), for FF-NN + PID."""
+    feedback = copy.deepcopy(pid)
+    feedback.feedforward = "none"
+    return feedback
+
+
+def _proposed(feedforward, feedback, nominal: RobotModel, plant: Plant, decoupling: bool, nominal_bias: bool = False):
+    torque = plant.mode == "torque"
+    return FNNController(feedforward, feedback, nominal=nominal if torque and decoupling else None, mode=plant.mode,
+                         nominal_bias=nominal_bias and torque)
+
+
+DERIVATIVE_MARGIN = 0.5  # kv_max / kd_max: auto = this fraction (a 6 dB gain margin) of the sampled loop's flip limit
+START_FRACTION = 0.9  # under an auto cap, an initial derivative gain above this fraction of the cap starts here
+
+
+def derivative_bound(value, nominal: RobotModel, mode: str, control_dt: float, servo=None,
+                     per_inertia: bool = False) -> float | None:
+    """A ``kv_max`` / ``kd_max`` config value resolved: a number as given, None, or for "auto"
+    :data:`DERIVATIVE_MARGIN` times :func:`~fnn_torch.control.controllers.derivative_flip_limit` of the nominal
+    model and the servo loop (what the controller's designer knows, never the randomized true plant).
+    ``per_inertia``: a torque-mode gain in N m s/rad (not multiplied by M̂(q)): the limit times the
+    smallest joint inertia 1/(M̂⁻¹(0))_ii."""
+    if value != "auto":
+        return None if value is None else float(value)
+    limit = derivative_flip_limit(nominal, mode, control_dt, servo=servo)
+    if mode == "torque" and per_inertia:
+        M = dynamics.mass_matrix(nominal, torch.zeros(nominal.dof, dtype=nominal.dtype)).detach()
+        limit *= float((1.0 / torch.linalg.inv(M).diagonal()).min())
+    return DERIVATIVE_MARGIN * limit
+
+
+def _fnn(section, nominal, plant, control_dt, ffnn):
+    s, g = section["fngs"], section["fngs"]["gains"][plant.mode]
+    kv_max = derivative_bound(s["kv_max"], nominal, plant.mode, control_dt, plant.servo)
+    kv = g["kv"]
+    if kv_max is not None and s["kv_max"] == "auto":
+        kv = min(kv, START_FRACTION * kv_max)
+    elif kv_max is not None and kv >= kv_max:
+        raise ConfigError(f"config key controller.fngs.gains.{plant.mode}.kv is {kv}; allowed: below "
+                          f"fngs.kv_max = {kv_max:.4g}")
+    fngs = FNGS(nominal.dof, error_scale=s["error_scale"], rate_scale=s["rate_scale"], kp=g["kp"], ki=g["ki"],
+                kv=kv, centers=s["centers"], width=s["width"], membership=s["membership"],
+                use_table1=s["use_table1"], dt=control_dt, integral_limit=s["integral_limit"],
+                integral=s["integral"], kv_max=kv_max, min_width=s["min_width"])
+    return _proposed(ffnn, fngs, nominal, plant, section["decoupling"], section["nominal_bias"]), fngs
+
+
+def _ffnn_pid(section, nominal, plant, control_dt, ffnn):
+    pid = build_pid(section, nominal, plant.mode, control_dt, feedback_only=section["decoupling"], servo=plant.servo)
+    return _proposed(ffnn, pid, nominal, plant, section["decoupling"]), pid
+
+
+def _pid(section, nominal, plant, control_dt, ffnn):
+    pid = build_pid(section, nominal, plant.mode, control_dt, servo=plant.servo)
+    return pid, pid
+
+
+def _fgs_pid(section, nominal, plant, control_dt, ffnn):
+    for mode, g in section["gains"].items():
+        if g["kp_max"] < g["kp_min"] or g["kd_max"] < g["kd_min"]:
+            raise ConfigError(f"config section {section['name']}.gains.{mode}: kp_max must be >= kp_min and kd_max "
+                              f">= kd_min, got {g}")
+    kd_max = derivative_bound(section["kd_max"], nominal, plant.mode, control_dt, plant.servo, per_inertia=True)
+    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt, kd_max=kd_max,
+                         start_fraction=START_FRACTION if section["kd_max"] == "auto" else None)
+    return ctrl, ctrl
+
+
+def _ffnn_only(section, nominal, plant, control_dt, ffnn):
+    return FNNController(ffnn, NoFeedback(nominal.dof, control_dt), mode=plant.mode), None
+
+
+def _through_servo(ctrl, nominal: RobotModel, plant: Plant):
+    """A torque law on a servo plant: through the nominal servo inverse."""
+    return TorqueToServo(ctrl, plant.servo, nominal.actuators.motor_constant) if plant.mode == "servo" else ctrl
+
+
+def _ctc(section, nominal, plant, control_dt, ffnn):
+    ctrl = ComputedTorque(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=control_dt)
+    return _through_servo(ctrl, nominal, plant), None
+
+
+def _mrgs(section, nominal, plant, control_dt, ffnn):
+    ctrl = ModelReferencedGS(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=control_dt,
+                             gravity_compensation=section["gravity_compensation"])
+    return _through_servo(ctrl, nominal, plant), None
+
+
+# -- the registry -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ControllerSpec:
+    """How one controller is configured, built, trained and saved."""
+
+    schema: type  # its config section
+    build: Callable  # (section, nominal, plant, control_dt, ffnn) -> (controller, trained part or None)
+    uses_ffnn: bool = False  # needs the stage-1 FF-NN
+    trains: str | None = None  # trainer.<trains> holds its stage-2 epochs and lr; None: nothing to train
+    checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part
+    kind: str | None = None  # serialization kind of that part (fnn_torch.run.serialization.CONTROLLER_KINDS)
+
+    @property
+    def is_pid_baseline(self) -> bool:
+        """Its trained part is the tuned PID baseline itself (pid.pt): no separate baseline to tune."""
+        return self.checkpoint == "pid"
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {
+    "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs"),
+    "ffnn_pid": ControllerSpec(FFNNPIDSection, _ffnn_pid, uses_ffnn=True, trains="pid", checkpoint="ffnn_pid",
+                               kind="pid"),
+    "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid"),
+    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid"),
+    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True),
+    "ctc": ControllerSpec(CTCSection, _ctc),
+    "mrgs": ControllerSpec(MRGSSection, _mrgs),
+}
+BASELINES = ("pid", "fgs_pid", "ctc", "mrgs")  # config keys baselines.<name>: the comparison every run reports
+TUNED_BASELINES = ("pid", "fgs_pid")  # tuned in train.py with the optimizer, loss and budget of the FN-GS (trainer.pid)
+
+
+def controller_spec(name: str) -> ControllerSpec:
+    if name not in CONTROLLERS:
+        raise ConfigError(f"config key controller.name is {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name]
+
+
+def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, control_dt: float, main: nn.Module | None,
+                         ffnn: FFNN | None, pid: TunablePID | None, fgs_pid: FuzzyGainPID | None = None) -> dict:
+    """Every controller of a comparison table: the main one, the tuned PID and fuzzy gain-scheduled PID, CTC,
+    MRGS, FF-NN + PID and the FF-NN alone.
+
+    ``main`` is the run's controller (None when its checkpoint is absent), ``pid`` and ``fgs_pid`` the tuned
+    baselines (None if not trained). Shared by the end-of-training table and ``evaluate.py``.
+    """
+    name = config["controller"]["name"]
+    out = {} if main is None else {name: main}
+    for baseline, tuned in (("pid", pid), ("fgs_pid", fgs_pid)):
+        if tuned is not None:
+            out.setdefault(baseline, tuned)
+    for baseline in ("ctc", "mrgs"):
+        if baseline not in out:
+            out[baseline] = CONTROLLERS[baseline].build(config["baselines"][baseline], nominal, plant, control_dt,
+                                                        None)[0]
+    if ffnn is not None and pid is not None and "ffnn_pid" not in out:  # the ablation: FF-NN + the tuned PID
+        out["ffnn_pid"] = _proposed(ffnn, pid_feedback(pid), nominal, plant, decoupling=False)
+    if ffnn is not None and "ffnn" not in out:  # the FF-NN alone (Fig. 10)
+        out["ffnn"] = _ffnn_only(None, nominal, plant, control_dt, ffnn)[0]
+    return out

@@ -1,0 +1,2 @@
+"""Evaluation: the task (scenarios, homes, limits), metrics, the optimal input, statistics, claims, figures, reports.
+"""

@@ -1,0 +1,451 @@
+"""Closed-loop evaluation: run several controllers on one scenario and plant, compute metrics.
+
+One code path for the end-of-training table (``train.py``) and the evaluator (``evaluate.py``).
+Results are plain data: ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}}``.
+A controller whose rollout diverges (:class:`~fnn_torch.sim.rollout.SimulationError`) does not stop
+the others: it is listed under ``result["diverged"] = {name: one-line reason}`` (a key present
+only when one diverged), its metrics are ``None`` per joint and it has no trajectory.
+
+``evaluate_scenario(..., optimal={...})`` adds the row ``"optimal"``: the best open-loop input on
+the exact plant within the actuator limits (:mod:`fnn_torch.eval.optimal`, which says what it bounds),
+warm-started from the controller with the lowest RMSE. It is a reference, not a controller:
+:func:`finished_controllers` leaves it out, :func:`format_table` never marks it best and adds
+``rmse/opt`` columns (each row's RMSE over the optimal row's), and :func:`verdict` never names it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ..sim.plant import Plant, randomize_plant
+from ..sim.reference import Reference
+from ..sim.rollout import SimulationError, Trajectory, simulate
+from . import metrics as M
+from . import optimal as O
+from .optimal import optimal_input
+from .task import HOMES, Scenario, check_limits, home_pose, scenario_applies, scenario_plant, scenario_reference
+
+__all__ = ["Scenario", "scenario_reference", "run_controllers", "trajectory_metrics", "evaluate_scenario",
+           "robustness_grid", "format_table", "finished_controllers", "divergence_reason", "DEFAULT_TABLE_METRICS",
+           "GRID_AXES", "HOMES", "home_pose", "scenario_plant", "mean_rmse", "check_limits", "status", "verdict",
+           "scenario_applies", "convergence_step", "CONVERGENCE_METRICS", "CONVERGENCE_TOLERANCE"]
+
+DEFAULT_TABLE_METRICS = ("rmse", "max_abs_error", "iae", "effort", "saturation_fraction")
+SATURATED = 0.5  # a joint at its actuator limit more than this fraction of the time is "saturated"
+GRID_AXES = ("payload", "friction_scale", "inertia_scale")  # robustness grid: kg, x nominal friction, x inertia
+OPTIMAL = "optimal"  # the name of the best-achievable row (fnn_torch.eval.optimal)
+OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "method")  # what optimal= may set
+
+
+# A simulated number counts once halving the step moves it by less than CONVERGENCE_TOLERANCE (SPEC §10).
+# Each headline metric's change is |a - b| / max(|a|, floor), a the reported value and b the check's: the floor,
+# in the metric's unit, keeps a value
+# near zero (a 0.01 % overshoot) from reading as a large relative move.
+CONVERGENCE_TOLERANCE = 0.01
+CONVERGENCE_METRICS = {"rmse": 0.0, "max_abs_error": 0.0, "overshoot": 1.0, "settling_time": 0.01,
+                       "steady_state_error": 1e-6}  # floors: rad, rad, % points, s, rad
+
+
+def convergence_step(dt: float, control_dt: float) -> float:
+    """The step the check compares ``dt`` with: 2 dt when it still divides the control period (then ``dt`` is the
+    finer of the pair, the reported one is the better converged), else dt / 2."""
+    ratio = control_dt / (2 * dt)
+    return 2 * dt if ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6 else dt / 2
+
+
+def _metric_change(values: dict, check: dict) -> tuple[float, str]:
+    """(largest relative change over CONVERGENCE_METRICS and joints, "metric jN" where it is)."""
+    worst, where = 0.0, ""
+    for metric, floor in CONVERGENCE_METRICS.items():
+        for j, (a, b) in enumerate(zip(values.get(metric) or [], check.get(metric) or [])):
+            if a is None and b is None:
+                continue
+            if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)):
+                change = 0.0 if a == b else math.inf
+            else:
+                change = abs(a - b) / max(abs(a), floor) if max(abs(a), floor) > 0 else 0.0
+            if not change <= worst:
+                worst, where = change, f"{metric} j{j}"
+    return worst, where
+
+
+def mean_rmse(controllers: dict) -> dict[str, float]:
+    """``{name: RMSE averaged over the joints}`` of ``{name: {"rmse": [per joint], ...}}``."""
+    return {n: sum(v["rmse"]) / len(v["rmse"]) for n, v in controllers.items()}
+
+
+def standstill_rmse(reference: Reference) -> torch.Tensor:
+    """(n,) the RMSE of not moving at all (holding the reference's first pose): the bar for "lost"."""
+    away = reference.q - reference.q[:1]  # (T, B, n)
+    return away.pow(2).mean((0, 1)).sqrt()
+
+
+def status(metrics: dict, standstill: list[float]) -> str:
+    """``ok``, or what is wrong: ``lost j0`` (RMSE above that of not moving at all), ``saturated 87 % j1``
+    (at the actuator limit more than half the time)."""
+    notes = []
+    for j, bar in enumerate(standstill):
+        rmse = metrics["rmse"][j]
+        if bar > 0 and rmse is not None and not rmse <= bar:
+            notes.append(f"lost j{j}")
+        sat = (metrics.get("saturation_fraction") or [None] * len(standstill))[j]
+        if sat is not None and sat > SATURATED:
+            notes.append(f"saturated {100 * sat:.0f} % j{j}")
+    return "; ".join(notes) or "ok"
+
+
+def run_controllers(plant: Plant, controllers: dict, reference: Reference, **rollout) -> dict[str, Trajectory]:
+    with torch.no_grad():
+        return {name: simulate(plant, ctrl, reference, **rollout) for name, ctrl in controllers.items()}
+
+
+def _actuator_limit(plant: Plant) -> torch.Tensor:
+    lim = plant.torque_limit
+    if plant.mode == "servo":
+        lim = torch.minimum(lim, plant.robot.actuators.motor_constant * plant.servo.voltage_limit)
+    return lim
+
+
+LAG_TRANSIENT = 0.2  # the first fifth of the horizon is left out of the phase lag (the start-up transient biases it)
+
+
+def trajectory_metrics(traj: Trajectory, plant: Plant, step: bool = False) -> dict[str, torch.Tensor]:
+    """Tracking and effort metrics; step metrics for a step scenario, else the error at velocity reversals
+    (:func:`fnn_torch.eval.metrics.reversal_error`) and the phase lag after the start-up transient."""
+    out = M.tracking_metrics(traj.t, traj.error)
+    out.update(M.effort_metrics(traj.t, traj.u, traj.tau, _actuator_limit(plant)))
+    out["nyquist_energy"] = M.nyquist_energy(traj.u)
+    if step:
+        out.update(M.step_metrics(traj.t, traj.q, traj.q_ref))
+    elif traj.t.shape[0] >= 10:
+        out.update(M.reversal_error(traj.t, traj.error, traj.qd_ref))
+        k0 = int(LAG_TRANSIENT * traj.t.shape[0])
+        out.update(M.phase_lag(traj.t[k0:], traj.q[k0:], traj.q_ref[k0:]))
+    return out
+
+
+def _held(reference: Reference, joint: int) -> Reference:
+    """The reference with every joint but ``joint`` held at its initial position."""
+    q, qd, qdd = reference.q.clone(), reference.qd.clone(), reference.qdd.clone()
+    others = [j for j in range(q.shape[-1]) if j != joint]
+    q[..., others] = reference.q[:1, :, others]
+    qd[..., others] = 0
+    qdd[..., others] = 0
+    return Reference(reference.t, q, qd, qdd)
+
+
+def divergence_reason(controller: str, scenario: str, exc: SimulationError, context: str = "") -> str:
+    """One line: which controller diverged on which scenario, and the rollout's step, time and batch element."""
+    where = f" ({context})" if context else ""
+    return f"controller {controller!r} diverged on scenario {scenario!r}{where}: {exc}"
+
+
+def _metric_names(scenario: Scenario, plant: Plant, reference: Reference) -> list[str]:
+    """The metrics evaluate_scenario reports for ``scenario``: those of a rollout that tracks perfectly."""
+    zeros = torch.zeros_like(reference.q)
+    ideal = Trajectory(reference.t, reference.q, reference.qd, reference.qdd, reference.q, reference.qd,
+                       reference.qdd, zeros, zeros, reference.q)
+    names = list(M.summarize(trajectory_metrics(ideal, plant, scenario.step)))
+    if scenario.coupling and plant.dof > 1:
+        names.append("coupling_index")
+    return names
+
+
+def _undefined(names, dof: int) -> dict[str, list[None]]:
+    return {m: [None] * dof for m in names}
+
+
+def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, optimal: dict | None = None,
+                      optimal_cache: dict | None = None, convergence: bool = False, **rollout) -> dict:
+    """Metrics of every controller on ``scenario`` (plant payload applied here).
+
+    Returns ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}, "trajectories"}``
+    and, when a controller's rollout diverged, ``"diverged": {name: reason}`` (see the module
+    docstring); the other controllers are evaluated as usual.
+
+    ``optimal``: options of :func:`~fnn_torch.eval.optimal.optimal_input` (any of :data:`OPTIMAL_OPTIONS`,
+    e.g. ``{"max_iterations": 200, "tolerance": 1e-4}``) to add the row ``controllers["optimal"]``
+    (same metrics; the coupling index, which would need one optimisation per joint, is None),
+    ``result["optimal"] = {"iterations", "converged", "tolerance", "method", "warm_start"}``
+    (warm_start: "flat" or the name of the controller whose input started it), its status and its
+    trajectory. None (default): no row. ``optimal_cache``: a dict shared by evaluations of the same
+    plant and scenario (the seeds of one experiment): the row is computed once per scenario name and
+    reused, since it depends on the plant and the reference only.
+
+    ``convergence=True`` runs every controller again at :func:`convergence_step` of ``dt`` and adds
+    ``result["convergence"] = {"dt", "check_dt", "tolerance", "controllers": {name: {"change", "where",
+    "converged"}}}``: the largest relative move of a headline metric (:data:`CONVERGENCE_METRICS`); a
+    controller that moves by more than :data:`CONVERGENCE_TOLERANCE` gets "not converged" in its status.
+    """
+    if optimal is not None:
+        if not isinstance(optimal, dict):
+            raise ValueError(f"optimal must be a dict of optimal_input options or None, got {type(optimal).__name__}")
+        unknown = sorted(set(optimal) - set(OPTIMAL_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown optimal option(s) {unknown}; allowed: {', '.join(OPTIMAL_OPTIONS)}")
+        if OPTIMAL in controllers:
+            raise ValueError(f"a controller is named {OPTIMAL!r}, the name of the optimal row; rename it")
+    plant = scenario_plant(scenario, plant)
+    r = plant.robot
+    control_dt = rollout.pop("control_dt", 2e-3)
+    ref = scenario_reference(scenario, r.dof, control_dt, r.dtype, r.device, robot=r)
+    result = {"scenario": scenario.name, "robot": r.name, "controllers": {}}
+    trajs, diverged = {}, {}
+    for name, ctrl in controllers.items():
+        result["controllers"][name] = None  # keeps the order; a diverged controller's Nones come below
+        context = ""
+        try:
+            traj = run_controllers(plant, {name: ctrl}, ref, **rollout)[name]
+            values = trajectory_metrics(traj, plant, scenario.step)
+            if scenario.coupling and r.dof > 1:
+                ci = []
+                for j in range(r.dof):
+                    context = f"coupling rollout, joint {j} moving alone"
+                    alone = run_controllers(plant, {name: ctrl}, _held(ref, j), **rollout)[name]
+                    others = [i for i in range(r.dof) if i != j]
+                    amp = (ref.q[..., others].amax(0) - ref.q[..., others].amin(0)).amax(-1) / 2  # (B,)
+                    ci.append(M.coupling_index(traj.error[..., j], alone.error[..., j], amp))
+                values["coupling_index"] = torch.stack(ci, -1)
+        except SimulationError as exc:
+            diverged[name] = divergence_reason(name, scenario.name, exc, context)
+            continue
+        result["controllers"][name] = M.summarize(values)
+        trajs[name] = traj
+    if convergence:
+        _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout)
+    if optimal is not None:
+        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout,
+                     optimal_cache)
+    if diverged:
+        names = _metric_names(scenario, plant, ref)
+        for name in diverged:
+            result["controllers"][name] = _undefined(names, r.dof)
+        result["diverged"] = diverged
+    _add_status(result, ref)
+    result["trajectories"] = trajs
+    return result
+
+
+def _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout) -> None:
+    """Every finished controller again at the check step; its largest headline-metric move (see evaluate_scenario)."""
+    dt = rollout.get("dt", 1e-3)
+    check_dt = convergence_step(dt, control_dt)
+    out = {}
+    for name in trajs:
+        try:
+            traj = run_controllers(plant, {name: controllers[name]}, ref,
+                                   **{**rollout, "dt": check_dt, "control_dt": control_dt})[name]
+            change, where = _metric_change(result["controllers"][name],
+                                           M.summarize(trajectory_metrics(traj, plant, scenario.step)))
+        except SimulationError:
+            change, where = math.inf, f"diverged at dt = {check_dt:g} s"
+        out[name] = {"change": change, "where": where, "converged": change <= CONVERGENCE_TOLERANCE}
+    result["convergence"] = {"dt": dt, "check_dt": check_dt, "tolerance": CONVERGENCE_TOLERANCE, "controllers": out}
+
+
+def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout, cache=None) -> None:
+    """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
+    rmse = mean_rmse({n: v for n, v in result["controllers"].items() if n in trajs})
+    start = min(rmse, key=rmse.get) if rmse else None
+    timing = {k: rollout[k] for k in ("dt", "integrator", "q0", "qd0", "seed") if k in rollout}
+    result["controllers"][OPTIMAL] = None
+    try:
+        if cache is not None and scenario.name in cache:
+            found, start = cache[scenario.name]
+        else:
+            found = optimal_input(plant, ref, control_dt=control_dt,
+                                  warm_start=None if start is None else trajs[start].u, **timing, **options)
+            if cache is not None:
+                cache[scenario.name] = (found, start)
+    except SimulationError as exc:
+        diverged[OPTIMAL] = divergence_reason(OPTIMAL, scenario.name, exc)
+        defaults = O.optimal_input.__kwdefaults__
+        result[OPTIMAL] = {"iterations": None, "converged": False, "method": options.get("method", defaults["method"]),
+                           "tolerance": options.get("tolerance", defaults["tolerance"]), "warm_start": None}
+        return
+    values = M.summarize(trajectory_metrics(found.trajectory, plant, scenario.step))
+    if scenario.coupling and plant.dof > 1:
+        values["coupling_index"] = [None] * plant.dof
+    result["controllers"][OPTIMAL] = values
+    result[OPTIMAL] = {"iterations": found.iterations, "converged": found.converged, "tolerance": found.tolerance,
+                       "method": found.method, "warm_start": start if found.warm_start == "controller" else "flat"}
+    trajs[OPTIMAL] = found.trajectory
+
+
+def _add_status(result: dict, ref: Reference) -> None:
+    bar = standstill_rmse(ref).tolist()
+    gone = result.get("diverged", {})
+    result["status"] = {n: "diverged" if n in gone else status(v, bar) for n, v in result["controllers"].items()}
+    for name, check in result.get("convergence", {}).get("controllers", {}).items():
+        if not check["converged"]:
+            note = (f"not converged ({check['where']} moves {100 * check['change']:.3g} % between dt = "
+                    f"{result['convergence']['dt']:g} and {result['convergence']['check_dt']:g} s)")
+            result["status"][name] = note if result["status"][name] == "ok" else f"{result['status'][name]}; {note}"
+
+
+def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, **rollout) -> dict:
+    """The grid payload × friction scale × inertia scale, every point one batch element of one rollout.
+
+    ``grid``: ``{axis: [values]}`` for each of :data:`GRID_AXES`. Returns the evaluate_scenario
+    layout (no trajectories) plus ``"grid": {"points": [{axis: value}], "rmse": {name: [per
+    point, mean over joints]}}``. A controller that diverges at any grid point is listed under
+    ``"diverged"`` (the reason names the point), has ``None`` metrics and no ``grid["rmse"]``
+    entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly none).
+    """
+    missing = [k for k in GRID_AXES if k not in grid]
+    if missing:
+        raise ValueError(f"scenario {scenario.name!r}: grid lacks {', '.join(missing)}; "
+                         f"it needs {', '.join(GRID_AXES)}")
+    axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
+    points = torch.cartesian_prod(*(torch.tensor(v, dtype=torch.float64) for v in axes.values()))  # (P, 3)
+    batched = randomize_plant(plant, points.shape[0], values={k: points[:, i] for i, k in enumerate(axes)})
+    control_dt = rollout.pop("control_dt", 2e-3)
+    ref = scenario_reference(scenario, plant.dof, control_dt, plant.robot.dtype, plant.robot.device,
+                             batch=points.shape[0], robot=plant.robot)
+    point_dicts = [dict(zip(axes, p)) for p in points.tolist()]
+    result = {"scenario": scenario.name, "robot": plant.robot.name, "controllers": {},
+              "grid": {"points": point_dicts, "rmse": {}}}
+    diverged = {}
+    for name, ctrl in controllers.items():
+        result["controllers"][name] = None
+        try:
+            traj = run_controllers(batched, {name: ctrl}, ref, **rollout)[name]
+        except SimulationError as exc:
+            point = f"grid point {point_dicts[exc.batch]}" if exc.batch is not None else ""
+            diverged[name] = divergence_reason(name, scenario.name, exc, point)
+            continue
+        values = trajectory_metrics(traj, batched)
+        result["controllers"][name] = M.summarize(values)
+        result["grid"]["rmse"][name] = values["rmse"].mean(-1).tolist()  # per grid point, mean over joints
+    if diverged:
+        names = _metric_names(dataclasses.replace(scenario, step=False, coupling=False), batched, ref)
+        for name in diverged:
+            result["controllers"][name] = _undefined(names, plant.dof)
+        result["diverged"] = diverged
+    _add_status(result, ref)
+    return result
+
+
+def finished_controllers(result: dict) -> dict[str, dict]:
+    """``result["controllers"]`` without the controllers that diverged (their metrics are None) and
+    without the optimal row (a reference, not a controller)."""
+    gone = result.get("diverged", {})
+    return {n: v for n, v in result["controllers"].items() if n not in gone and not _is_optimal(result, n)}
+
+
+def _is_optimal(result: dict, name: str) -> bool:
+    """``name`` is the optimal row of ``result`` (a controller may be called "optimal" in a result without one)."""
+    return name == OPTIMAL and OPTIMAL in result
+
+
+def _ratio(value, reference) -> float | None:
+    """value / reference, inf for a positive value over 0, None when either is undefined."""
+    if value is None or reference is None or value != value or reference != reference:
+        return None
+    if reference == 0:
+        return 1.0 if value == 0 else math.inf
+    return value / reference
+
+
+def format_table(result: dict, metrics=DEFAULT_TABLE_METRICS) -> str:
+    """A Markdown table: one row per controller, one column per metric and joint; best marked *.
+
+    A controller that diverged shows "diverged" in every cell, and a line after the table gives
+    the reason; a metric that is undefined (None) or NaN shows "n/a" / "nan". With the optimal row,
+    one more column per joint, ``rmse/opt``: the row's RMSE over the optimal row's (1 for itself, inf
+    where the optimum is exactly 0); best is always among the controllers, never the optimal row.
+    """
+    ctrls = result["controllers"]
+    diverged = result.get("diverged", {})
+    names = list(ctrls)
+    first = next(iter(ctrls.values()))
+    dof = len(first["rmse"])
+    values = {n: {(m, j): (None if n in diverged else ctrls[n][m][j]) for m in metrics if m in first
+                  for j in range(dof)} for n in names}
+    cols = [(m, j) for m in metrics if m in first for j in range(dof)]
+    units = {m: M.METRIC_UNITS.get(m, "") for m in metrics}
+    if OPTIMAL in result and OPTIMAL in ctrls:
+        opt = None if OPTIMAL in diverged else ctrls[OPTIMAL]["rmse"]
+        for n in names:
+            for j in range(dof):
+                own = None if n in diverged else ctrls[n]["rmse"][j]
+                values[n][("rmse/opt", j)] = 1.0 if n == OPTIMAL and own is not None else (
+                    _ratio(own, opt[j]) if opt is not None else None)
+        cols += [("rmse/opt", j) for j in range(dof)]
+        units["rmse/opt"] = "-"
+    states = result.get("status")
+    header = "| controller | " + " | ".join(f"{m} j{j} [{units[m]}]" for m, j in cols) + " |"
+    rule = "|---|" + "---:|" * len(cols)
+    if states:
+        header, rule = header + " status |", rule + "---|"
+    rows_ranked = [n for n in names if not _is_optimal(result, n)]  # controllers: the optimal row is never best
+    ranked = [n for n in rows_ranked if n not in diverged]
+    best = {}
+    for col in cols:
+        finite = [v for n in ranked if (v := values[n][col]) is not None and v == v]
+        best[col] = min(finite) if finite else None
+    rows = []
+    for n in names:
+        cells = []
+        for col in cols:
+            v = values[n][col]
+            if n in diverged:
+                cell = "diverged"
+            elif v is None:
+                cell = "n/a"
+            else:
+                cell = f"{v:.4g}" if v == v else "nan"
+            mark = (n in ranked and v is not None and best[col] is not None and v == best[col]
+                    and len(rows_ranked) > 1)
+            cells.append(f"**{cell}**" if mark else cell)
+        rows.append(f"| {n} | " + " | ".join(cells) + " |" + (f" {states[n]} |" if states else ""))
+    notes = ["", *(f"- {reason}" for reason in diverged.values())] if diverged else []
+    return "\n".join([f"scenario {result['scenario']} on {result['robot']}", header, rule, *rows, *notes])
+
+
+def verdict(result: dict) -> str:
+    """One sentence on who tracks best, honest about failures.
+
+    Controllers that diverged or lost the reference are never called better; when every
+    controller fails it says so, and when every one sits at the actuator limit it says the limit,
+    not the controller, decides.
+    """
+    states = result.get("status", {})
+    finished = finished_controllers(result)
+    if not finished:
+        return "Every controller diverged."
+    tracking = {n: v for n, v in finished.items() if "lost" not in states.get(n, "ok")}
+    saturated = [n for n in finished if "saturated" in states.get(n, "ok")]
+    limit = (" The actuator limit decides here: every controller is at its limit most of the time."
+             if len(saturated) == len(finished) else "")
+    if not tracking:
+        return ("Every controller lost the reference (RMSE above that of not moving): none is better here." + limit
+                + _versus_optimal(result, finished))
+    mean = mean_rmse(tracking)
+    best = min(mean, key=mean.get)
+    sentence = f"Lowest mean RMSE: **{best}** ({mean[best]:.3g} rad)."
+    if "fnn" in mean and "pid" in mean and mean["fnn"] > 0:
+        ratio = mean["pid"] / mean["fnn"]
+        sentence += (f" Tuned PID / proposed mean RMSE = {ratio:.2f}: the proposed controller is "
+                     + ("better." if ratio > 1 else "worse here (the PID wins)."))
+    elif "fnn" in finished and "fnn" not in tracking:
+        sentence += " The proposed controller lost the reference."
+    return sentence + limit + _versus_optimal(result, tracking)
+
+
+def _versus_optimal(result: dict, candidates: dict) -> str:
+    """" The best controller is X× the best achievable (optimal row)." when the row exists and finished."""
+    if not (OPTIMAL in result and OPTIMAL in result["controllers"]) or OPTIMAL in result.get("diverged", {}):
+        return ""
+    mean = mean_rmse(candidates)
+    if not mean:
+        return ""
+    best = min(mean, key=mean.get)
+    opt = result["controllers"][OPTIMAL]["rmse"]
+    ratio = _ratio(mean[best], sum(opt) / len(opt))
+    if ratio == math.inf:
+        return f" The best controller, {best}, has a mean RMSE above 0; the optimal row tracks exactly."
+    return f" The best controller, {best}, is {ratio:.3g}× the best achievable (optimal row)."

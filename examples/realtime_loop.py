@@ -173,7 +173,7 @@ def run(ctrl, plant, args, period: float) -> None:
     n, steps = plant.dof, int(round(args.duration / period))
     t = torch.arange(steps + 1, dtype=torch.float64) * period
     ref = fnn_torch.sim.reference.sine(t, dof=n, amplitude=args.amplitude, omega=args.omega)
-    timing, held = Timing(period / args.substeps, period), Held(n, period)
+    timing, held = Timing(period / args.substeps, period, "semi_implicit"), Held(n, period)
     friction = plant.friction_params()
     state = LoopState(ref.q[0].clone(), ref.qd[0].clone(), {})
     refs = [tuple(x[k, 0].numpy() for x in (ref.q, ref.qd, ref.qdd)) for k in range(steps)]
@@ -196,7 +196,7 @@ def run(ctrl, plant, args, period: float) -> None:
                 compute[k] = time.perf_counter() - c0
                 held.u = torch.from_numpy(u).unsqueeze(0)
                 inputs = StepInputs(tuple(x[k] for x in (ref.q, ref.qd, ref.qdd)))
-                state, _ = control_step(plant, held, state, inputs, timing, "semi_implicit", friction)
+                state, _ = control_step(plant, held, state, inputs, timing, friction)
                 cycle[k] = time.perf_counter() - starts[k]
                 if not np.isfinite(err[k]).all():
                     raise FloatingPointError(f"the closed loop diverged at step {k} (t = {k * period:.3f} s)")

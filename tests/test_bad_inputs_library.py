@@ -58,8 +58,9 @@ def fingerprint(two_link):
 
 
 def _module(kind: str):
-    return {"ffnn": lambda: FFNN(2, hidden=3, seed=0), "fngs": lambda: FNGS(2),
-            "pid": lambda: TunablePID([4.0, 9.0], 1.0, 0.5), "fgs_pid": lambda: FuzzyGainPID(dof=2)}[kind]()
+    return {"ffnn": lambda: FFNN(2, hidden=3, seed=0), "fngs": lambda: FNGS(2, dt=2e-3),
+            "pid": lambda: TunablePID([4.0, 9.0], 1.0, 0.5, dt=2e-3),
+            "fgs_pid": lambda: FuzzyGainPID(dof=2, dt=2e-3)}[kind]()
 
 
 def _write(path: Path, kind: str, fingerprint: dict, edit=None) -> Path:
@@ -183,7 +184,7 @@ def test_good_checkpoint_loads(tmp_path, fingerprint, kind):
 
 
 def test_controller_from_dict_where_is_optional():
-    data = controller_to_dict(FNGS(2))
+    data = controller_to_dict(FNGS(2, dt=2e-3))
     data["model_args"]["dof"] = "2"
     with pytest.raises(ValueError, match=r"^fngs model_args dof"):
         controller_from_dict(data)
@@ -377,7 +378,7 @@ def _trainer(kind: str, lr: float, gains=None, rollout=None):
     n = robot.dof
     plant = Plant(robot=robot)
     ref = sine(time_grid(0.04, 2e-3), batch=1, dof=n)
-    ctrl = TunablePID(torch.full((n,), 50.0), 0.0, 1.0) if kind == "pid" else FNGS(n, kp=50.0, kv=1.0)
+    ctrl = TunablePID(torch.full((n,), 50.0), 0.0, 1.0, dt=2e-3) if kind == "pid" else FNGS(n, kp=50.0, kv=1.0, dt=2e-3)
     if gains is not None:
         with torch.no_grad():
             ctrl.gain_weight.fill_(gains)
@@ -457,12 +458,12 @@ def unlimited(two_link):
 
 
 def _controllers(*names):
-    made = {"pid": lambda: PID(kp=100.0, kd=10.0, dof=2), "wild": lambda: PID(kp=1e12, kd=1e9, dof=2),
-            "wild2": lambda: PID(kp=1e13, dof=2), "held_nan": _NanWhenJoint1Held}
+    made = {"pid": lambda: PID(kp=100.0, kd=10.0, dof=2, dt=2e-3), "wild": lambda: PID(kp=1e12, kd=1e9, dof=2, dt=2e-3),
+            "wild2": lambda: PID(kp=1e13, dof=2, dt=2e-3), "held_nan": _NanWhenJoint1Held}
     return {n: made[n]() for n in names}
 
 
-ROLLOUT = {"dt": 1e-3, "integrator": "semi_implicit"}
+ROLLOUT = {"dt": 1e-3, "control_dt": 2e-3, "integrator": "semi_implicit"}
 EVAL_CASES = [
     ("diverging pid", lambda p: evaluate_scenario(Scenario("case1_sine", horizon=0.1), p, _controllers("pid", "wild"),
                                                   **ROLLOUT),
@@ -517,7 +518,7 @@ def test_simulation_error_carries_step_time_and_batch(unlimited):
     ref = sine(time_grid(0.1, 2e-3), batch=3, dof=2)
     kp = torch.tensor([1e12, 0.0], dtype=F64)
     with pytest.raises(SimulationError) as info:
-        simulate(unlimited, PID(kp=kp, dof=2), ref, integrator="semi_implicit")
+        simulate(unlimited, PID(kp=kp, dof=2, dt=2e-3), ref, integrator="semi_implicit")
     err = info.value
     assert isinstance(err.step, int) and isinstance(err.batch, int) and isinstance(err.time, float)
     assert f"control step {err.step} (t = {err.time:.4f} s), batch element {err.batch}:" in one_line(str(err))

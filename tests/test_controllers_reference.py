@@ -214,7 +214,7 @@ def test_servo_eq10_inverse_tracks_reference(servo_one_link):
     plant, kp, kv, J = servo_one_link
     ref = sine(time_grid(0.6, CDT), dof=1, amplitude=SINE_A, omega=SINE_W)
     e10 = simulate(plant, Eq10(kp, kv, J), ref, integrator="rk4")
-    plain = simulate(plant, PID(0.0, dof=1, feedforward="position"), ref, integrator="rk4")
+    plain = simulate(plant, PID(0.0, dof=1, feedforward="position", dt=2e-3), ref, integrator="rk4")
     torch.testing.assert_close(plain.u, ref.q, rtol=0, atol=0)
     e_ff = float(e10.error.abs().max())
     _note("servo eq. 10 inverse, max |e| (rad)", e_ff)
@@ -248,7 +248,7 @@ def test_computed_torque_one_link_error_dynamics():
     robot = _unlimited(load_robot("one_link"))
     plant = Plant(robot=robot, friction=())  # torque mode
     kp = 400.0
-    ctrl = ComputedTorque(robot, kp=kp)
+    ctrl = ComputedTorque(robot, kp=kp, dt=2e-3)
     kv = 2 * math.sqrt(kp)
     torch.testing.assert_close(ctrl.kv, torch.tensor([kv], dtype=F64), rtol=1e-15, atol=0)  # eq. 5
     steps = 301
@@ -306,7 +306,7 @@ def ct_two_link_run(two_link):
     q0 = ref.q[0].clone()
     q0[0] -= torch.tensor(CT_E0, dtype=F64)
     with torch.no_grad():
-        traj = simulate(plant, ComputedTorque(two_link, kp=CT_KP), ref, q0=q0, qd0=ref.qd[0])
+        traj = simulate(plant, ComputedTorque(two_link, kp=CT_KP, dt=2e-3), ref, q0=q0, qd0=ref.qd[0])
     return plant, ref, q0, traj
 
 
@@ -343,7 +343,7 @@ def test_computed_torque_two_link_decouples_joints(ct_two_link_run, two_link):
     assert e2 < 1e-4 and float((ref.q[:, 1, 1] - ref.q[0, 1, 1]).abs().max()) > 0.04  # joint 2 moves, and tracks
     # an independent-joint PD with the same per-joint bandwidth (k = M_ii k_p) does not decouple
     M = D.mass_matrix(two_link, ref.q[0, 1])
-    pd = PID(torch.diagonal(M) * CT_KP, 0.0, torch.diagonal(M) * 2 * math.sqrt(CT_KP))
+    pd = PID(torch.diagonal(M) * CT_KP, 0.0, torch.diagonal(M) * 2 * math.sqrt(CT_KP), dt=2e-3)
     ref1 = Reference(ref.t, ref.q[:, 1:], ref.qd[:, 1:], ref.qdd[:, 1:])
     # gravity compensated at the start so only the coupling moves joint 1
     g0 = D.gravity_torques(two_link, ref.q[0, 1:])
@@ -364,7 +364,7 @@ def test_computed_torque_two_link_decouples_joints(ct_two_link_run, two_link):
 
 def test_computed_torque_formula(two_link):
     batched = two_link.replace(mass=torch.tensor([[1.0, 1.0], [1.2, 0.8]], dtype=F64))
-    ctrl = ComputedTorque(batched, kp=[100.0, 50.0], ki=[10.0, 5.0], kv=[15.0, 12.0])
+    ctrl = ComputedTorque(batched, kp=[100.0, 50.0], ki=[10.0, 5.0], kv=[15.0, 12.0], dt=2e-3)
     gen = torch.Generator().manual_seed(0)
     r = [torch.randn(2, 2, generator=gen, dtype=F64) for _ in range(3)]
     q, qd = torch.randn(2, 2, generator=gen, dtype=F64), torch.randn(2, 2, generator=gen, dtype=F64)
@@ -449,12 +449,12 @@ def test_pid_output_limit_and_anti_windup():
 )
 def test_pid_rejects_bad_gains(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        PID(**kwargs)
+        PID(**{"dt": 2e-3, **kwargs})  # the period where the case gives none
 
 
 def test_pid_gains_may_require_grad():
     kp = torch.tensor([1.0, 2.0], dtype=F64, requires_grad=True)
-    pid = PID(kp)
+    pid = PID(kp, dt=2e-3)
     z = torch.zeros(1, 2, dtype=F64)
     u, _, _ = pid(pid.init_state((1,)), (z + 1, z, z), (z, z))
     (g,) = torch.autograd.grad(u.sum(), kp)
@@ -474,6 +474,6 @@ def test_pid_gains_may_require_grad():
     ],
 )
 def test_computed_torque_rejects_bad_input(two_link, kwargs, match):
-    kwargs = {"robot": two_link, **kwargs}
+    kwargs = {"robot": two_link, "dt": 2e-3, **kwargs}
     with pytest.raises(ValueError, match=match):
         ComputedTorque(**kwargs)

@@ -51,7 +51,7 @@ def signed_weights(size: int, bound: float = 5.0):
        width_weight=st.lists(st.floats(0.55, 1.4), min_size=12, max_size=12))
 def test_strengths_sum_to_one_random_memberships(membership, errs, centers, width_weight):
     """Random centres and widths (0.3..2 scale units), errors within ±5 scale units."""
-    f = FNGS(2, membership=membership, error_scale=[0.01, 0.02], rate_scale=[0.1, 0.3])
+    f = FNGS(2, membership=membership, error_scale=[0.01, 0.02], rate_scale=[0.1, 0.3], dt=2e-3)
     with torch.no_grad():
         f.centers.copy_(f64(centers).reshape(2, 2, 3))
         f.width_weight.copy_(f64(width_weight).reshape(2, 2, 3))
@@ -64,7 +64,7 @@ def test_strengths_sum_to_one_random_memberships(membership, errs, centers, widt
 
 
 def _check_huge(membership, errs):
-    f = FNGS(2, membership=membership, kp=2.0, ki=1.0, kv=0.5)
+    f = FNGS(2, membership=membership, kp=2.0, ki=1.0, kv=0.5, dt=2e-3)
     e = f64(errs).reshape(2, 2)
     mu_bar = f.strengths(e[0], e[1])
     assert torch.isfinite(mu_bar).all() and torch.all(mu_bar >= 0)
@@ -92,7 +92,7 @@ def test_gaussian_strengths_sum_to_one_for_huge_errors(errs):
 
 def test_gaussian_step_sized_error_gets_feedback():
     """Paper case 3 is a 0.5 rad step: with the default scales the FN-GS must still push back."""
-    f = FNGS(1, kp=100.0, kv=10.0)
+    f = FNGS(1, kp=100.0, kv=10.0, dt=2e-3)
     with torch.no_grad():
         u, _, info = f.compensate(f.init_state(), f64([0.3]), f64([0.0]))
     assert float(info["strengths"].sum()) == pytest.approx(1.0)
@@ -104,7 +104,7 @@ def test_gaussian_step_sized_error_gets_feedback():
 @settings(max_examples=15, deadline=None)
 @given(gains=signed_weights(2 * 3 * 9, 10.0), errs=errors_strategy(2, 0.05))
 def test_scheduled_gains_nonnegative_for_any_weights(membership, use_table1, gains, errs):
-    f = FNGS(2, membership=membership, use_table1=use_table1)
+    f = FNGS(2, membership=membership, use_table1=use_table1, dt=2e-3)
     with torch.no_grad():
         f.gain_weight.copy_(f64(gains).reshape(2, 3, 9))
     assert torch.all(f.rule_gains >= 0)
@@ -118,14 +118,14 @@ def test_scheduled_gains_nonnegative_for_any_weights(membership, use_table1, gai
 @SETTINGS
 @given(width_weight=signed_weights(2 * 2 * 3, 10.0), min_width=st.floats(1e-6, 1.0))
 def test_widths_positive_for_any_width_weight(width_weight, min_width):
-    f = FNGS(2, min_width=min_width, width=2.0)
+    f = FNGS(2, min_width=min_width, width=2.0, dt=2e-3)
     with torch.no_grad():
         f.width_weight.copy_(f64(width_weight).reshape(2, 2, 3))
     assert torch.all(f.widths >= min_width) and torch.all(f.widths > 0)
 
 
 def test_initial_width_and_gains_are_as_requested():
-    f = FNGS(2, width=0.5, kp=[4.0, 9.0], ki=1.0, kv=[[float(i) for i in range(9)]] * 2, use_table1=False)
+    f = FNGS(2, width=0.5, kp=[4.0, 9.0], ki=1.0, kv=[[float(i) for i in range(9)]] * 2, use_table1=False, dt=2e-3)
     torch.testing.assert_close(f.widths, torch.full((2, 2, 3), 0.5, dtype=F64), rtol=1e-12, atol=0)
     torch.testing.assert_close(f.rule_gains[:, 0], f64([[4.0] * 9, [9.0] * 9]), rtol=1e-12, atol=0)
     torch.testing.assert_close(f.rule_gains[:, 2], f64([list(range(9))] * 2), rtol=1e-12, atol=1e-15)
@@ -133,7 +133,7 @@ def test_initial_width_and_gains_are_as_requested():
 
 def test_width_below_min_width_is_refused():
     with pytest.raises(ValueError, match=r"membership width must be > min_width = 0.001, got 0.0001"):
-        FNGS(1, width=1e-4)
+        FNGS(1, width=1e-4, dt=2e-3)
 
 
 # -- reduction to PID when all memberships coincide --------------------------------------------------
@@ -201,10 +201,10 @@ def test_rule_masks_are_table1():
     expected[1, list(PID_RULES)] = 1
     expected[2, list(PD_RULES + PID_RULES)] = 1
     np.testing.assert_array_equal(masks.numpy(), expected)
-    f = FNGS(1, kp=1.0, ki=1.0, kv=1.0)
+    f = FNGS(1, kp=1.0, ki=1.0, kv=1.0, dt=2e-3)
     for i in P_RULES:  # a P rule never produces I or D action
         assert float(f.rule_gains[0, 1, i].detach()) == 0 and float(f.rule_gains[0, 2, i].detach()) == 0
-    torch.testing.assert_close(FNGS(1, use_table1=False).masks, torch.ones(3, 9, dtype=F64))
+    torch.testing.assert_close(FNGS(1, use_table1=False, dt=2e-3).masks, torch.ones(3, 9, dtype=F64))
 
 
 @pytest.mark.parametrize("membership", FAMILIES)
@@ -235,7 +235,7 @@ def test_huge_i_d_gains_on_p_rules_change_nothing(membership):
 def test_corner_rules_give_pure_p(membership, x, width):
     """Both errors big (x scale units out, where the S set has died off): the corner rule dominates and
     the scheduled law is a pure P, K_i ≈ K_v ≈ 0 although every rule has k_i = k_v = 1."""
-    f = FNGS(1, kp=3.0, ki=1.0, kv=1.0, membership=membership, width=width)
+    f = FNGS(1, kp=3.0, ki=1.0, kv=1.0, membership=membership, width=width, dt=2e-3)
     integral = f64([0.7])
     for s in (-1, 1):
         for r in (-1, 1):
@@ -317,7 +317,7 @@ def test_matches_hand_computation_of_eq18_30(membership):
 
 
 def test_batched_shapes_and_controller_interface():
-    f = FNGS(2, kp=1.0, ki=0.5, kv=0.2)
+    f = FNGS(2, kp=1.0, ki=0.5, kv=0.2, dt=2e-3)
     state = f.init_state((4, 3))
     assert state["integral"].shape == (4, 3, 2)
     z = torch.zeros(4, 3, 2, dtype=F64)
@@ -383,16 +383,16 @@ def test_save_load_roundtrip_identical_outputs(membership, use_table1, tmp_path)
 
 
 def test_load_refuses_mismatches():
-    data = controller_to_dict(FNGS(2))
+    data = controller_to_dict(FNGS(2, dt=2e-3))
     with pytest.raises(ValueError, match="fngs controller is for 2 joints, but the robot has 3"):
         controller_from_dict(data, dof=3)
     with pytest.raises(ValueError, match="expected a 'pid' controller, got 'fngs'"):
         controller_from_dict(data, kind="pid")
-    bad = controller_to_dict(FNGS(2))
+    bad = controller_to_dict(FNGS(2, dt=2e-3))
     bad["model_args"]["dof"] = 3  # dof-2 tensors into dof-3 args
     with pytest.raises(ValueError, match=r"'centers' has shape \(2, 2, 3\).*needs \(3, 2, 3\)"):
         controller_from_dict(bad)
-    missing = controller_to_dict(FNGS(1))
+    missing = controller_to_dict(FNGS(1, dt=2e-3))
     del missing["state_dict"]["gain_weight"]
     with pytest.raises(ValueError, match=r"missing \['gain_weight'\]"):
         controller_from_dict(missing)
@@ -402,7 +402,7 @@ def test_load_refuses_mismatches():
 def test_figures_write_pngs(tmp_path):
     import matplotlib.pyplot as plt
 
-    before = FNGS(2, kp=[1.0, 2.0], ki=0.5, kv=0.3)
+    before = FNGS(2, kp=[1.0, 2.0], ki=0.5, kv=0.3, dt=2e-3)
     after = copy.deepcopy(before)
     with torch.no_grad():
         after.centers.mul_(1.3)
@@ -450,9 +450,9 @@ def test_figures_write_pngs(tmp_path):
 ])
 def test_bad_arguments_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        FNGS(**kwargs)
+        FNGS(**{"dt": 2e-3, **kwargs})  # the period where the case gives none
 
 
 def test_nonpositive_output_limit_raises():
     with pytest.raises(ValueError, match="output_limit"):
-        FNGS(1, output_limit=-1.0)
+        FNGS(1, output_limit=-1.0, dt=2e-3)

@@ -199,7 +199,7 @@ _positive = st.floats(1e-3, 1e3, allow_nan=False)
        error_scale=_positive, rate_scale=_positive, paper=st.booleans(), seed=st.integers(0, 2**16))
 def test_gains_stay_inside_their_ranges(kp_min, kp_width, kd_min, kd_width, error_scale, rate_scale, paper, seed):
     ctrl = FuzzyGainPID((kp_min, kp_min + kp_width), (kd_min, kd_min + kd_width), error_scale=error_scale,
-                        rate_scale=rate_scale, dof=1, defuzzification="paper" if paper else "singleton")
+                        rate_scale=rate_scale, dof=1, defuzzification="paper" if paper else "singleton", dt=2e-3)
     g = torch.Generator().manual_seed(seed)
     e = torch.randn(64, 1, generator=g, dtype=F64) * 2 * error_scale
     ed = torch.randn(64, 1, generator=g, dtype=F64) * 2 * rate_scale
@@ -322,9 +322,9 @@ def _run(plant, ctrl, ref, **kw):
 def test_far_ranges_are_the_fixed_pid_in_closed_loop(table2_servo):
     """e_M, ė_M ≫ the errors: only (ZO, ZO) fires, so the loop is PID(K_p,max, K_p,max²/(3 K_d,max), K_d,max)."""
     fgs = FuzzyGainPID((2.0, 3.0), (0.1, 0.2), error_scale=1e9, rate_scale=1e9, dof=2, feedforward="position",
-                       integral_limit=1.0)
+                       integral_limit=1.0, dt=2e-3)
     kp, kd = (float(fgs.ranges.detach()[i, 0]) for i in (1, 3))
-    pid = TunablePID(kp, kp**2 / (3 * kd), kd, dof=2, feedforward="position", integral_limit=1.0)
+    pid = TunablePID(kp, kp**2 / (3 * kd), kd, dof=2, feedforward="position", integral_limit=1.0, dt=2e-3)
     ref = _sine(0.4)
     with torch.no_grad():
         a, b = _run(table2_servo, fgs, ref), _run(table2_servo, pid, ref)
@@ -354,7 +354,7 @@ def test_tracks_the_case1_sine_on_the_table2_servo(table2_servo, two_link):
 @pytest.mark.parametrize("defuzzification", ["singleton", "paper"])
 def test_every_parameter_gets_a_gradient_through_a_closed_loop(table2_servo, defuzzification):
     ctrl = FuzzyGainPID((1.5, 3.0), (0.05, 0.2), error_scale=0.02, rate_scale=0.2, dof=2, feedforward="position",
-                        integral_limit=1.0, defuzzification=defuzzification)
+                        integral_limit=1.0, defuzzification=defuzzification, dt=2e-3)
     ref = _sine(0.1, amplitude=0.05)
     q0 = ref.q[0] + torch.tensor([[0.015, -0.01]], dtype=F64)  # start off the reference: errors across the sets
     run = _run(table2_servo, ctrl, ref, q0=q0)

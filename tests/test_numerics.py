@@ -51,8 +51,8 @@ def test_step_jacobian_matches_central_differences(servo_plant):
     q, qd, z = (0.05 * torch.randn(2, 2, generator=gen, dtype=torch.float64) for _ in range(3))
     state = LoopState(q, qd, {"integral": z})
     inputs = StepInputs(tuple(r[3] for r in (ref.q, ref.qd, ref.qdd)))
-    timing = Timing(1e-3, T_C)
-    J = step_jacobian(servo_plant, ctrl, state, inputs, timing, "rk4")
+    timing = Timing(1e-3, T_C, "rk4")
+    J = step_jacobian(servo_plant, ctrl, state, inputs, timing)
     assert J.shape == (2, 6, 6)
     x = torch.cat([q, qd, z], -1)
     h = 1e-6
@@ -63,7 +63,7 @@ def test_step_jacobian_matches_central_differences(servo_plant):
         for sign in (1, -1):
             xs = x + sign * dx
             new, _ = control_step(servo_plant, ctrl, LoopState(xs[:, :2], xs[:, 2:4], {"integral": xs[:, 4:]}),
-                                  inputs, timing, "rk4")
+                                  inputs, timing)
             out.append(torch.cat([new.q, new.qd, new.controller["integral"]], -1))
         column = (out[0] - out[1]) / (2 * h)  # (B, 6)
         torch.testing.assert_close(J[:, :, i], column, rtol=1e-6, atol=1e-7)
@@ -133,7 +133,7 @@ def test_incremental_integral_has_no_hidden_derivative_gain():
 @settings(max_examples=40, deadline=None)
 @given(w=st.lists(st.floats(-30.0, 30.0), min_size=18, max_size=18), kv_max=st.floats(1e-3, 10.0))
 def test_bounded_kv_for_any_weights(w, kv_max):
-    f = FNGS(2, kv=0.5 * kv_max, kv_max=kv_max)
+    f = FNGS(2, kv=0.5 * kv_max, kv_max=kv_max, dt=2e-3)
     with torch.no_grad():
         f.gain_weight[:, 2] = torch.tensor(w, dtype=torch.float64).reshape(2, 9)
     k_v = f.rule_gains[:, 2]
@@ -141,12 +141,12 @@ def test_bounded_kv_for_any_weights(w, kv_max):
 
 
 def test_bounded_kv_starts_at_the_given_gain_and_refuses_one_above():
-    f = FNGS(2, kp=2.0, ki=10.0, kv=0.1, kv_max=0.17, use_table1=False)
+    f = FNGS(2, kp=2.0, ki=10.0, kv=0.1, kv_max=0.17, use_table1=False, dt=2e-3)
     torch.testing.assert_close(f.rule_gains[:, 2], torch.full((2, 9), 0.1, dtype=torch.float64), rtol=1e-13, atol=0)
     with pytest.raises(ValueError, match="initial kv must be < kv_max = 0.17, got 0.2"):
-        FNGS(2, kv=0.2, kv_max=0.17)
+        FNGS(2, kv=0.2, kv_max=0.17, dt=2e-3)
     with pytest.raises(ValueError, match='unknown integral form "trapezoid"; choose one of positional, incremental'):
-        FNGS(2, integral="trapezoid")
+        FNGS(2, integral="trapezoid", dt=2e-3)
 
 
 def test_incremental_integral_clamp():
@@ -205,7 +205,7 @@ def test_capped_gains_survive_a_checkpoint_round_trip():
 
     pid = TunablePID([5.0, 4.0], [15.0, 12.0], [0.17, 0.1], dt=T_C, kd_max=0.174)
     fgs = FuzzyGainPID((2.0, 3.0), (0.05, 0.15), dof=2, dt=T_C, kd_max=0.174)
-    fngs = FNGS(2, kv=0.16, kv_max=0.174, integral="incremental", min_width=0.25)
+    fngs = FNGS(2, kv=0.16, kv_max=0.174, integral="incremental", min_width=0.25, dt=2e-3)
     for module, gains in ((pid, lambda m: m.gains), (fgs, lambda m: m.ranges), (fngs, lambda m: m.rule_gains)):
         back = controller_from_dict(controller_to_dict(module))
         torch.testing.assert_close(gains(back), gains(module), rtol=0, atol=0)

@@ -317,7 +317,8 @@ def test_evaluate_scenario_refuses_bad_optimal_options():
         evaluate_scenario(scenario, plant, pid, optimal={"warm_start": None})
     with pytest.raises(ValueError, match="a controller is named 'optimal'"):
         evaluate_scenario(scenario, plant, {"optimal": pid["pid"]}, optimal={})
-    result = evaluate_scenario(scenario, plant, {"optimal": pid["pid"]})  # a controller may be called so without it
+    # a controller may be called so without it
+    result = evaluate_scenario(scenario, plant, {"optimal": pid["pid"]}, control_dt=TC)
     assert list(finished_controllers(result)) == ["optimal"]
 
 

@@ -51,7 +51,7 @@ def test_torque_law_is_ffnn_plus_decoupled_fngs(two_link):
     B = 3
     q, qd = 0.5 * torch.randn(B, 2, generator=g, dtype=F64), torch.randn(B, 2, generator=g, dtype=F64)
     ref = tuple(x + 0.01 * torch.randn(B, 2, generator=g, dtype=F64) for x in (q, qd, torch.zeros(B, 2, dtype=F64)))
-    ff, fb = FFNN(2, seed=1), FNGS(2, kp=KP, ki=KI, kv=KV)
+    ff, fb = FFNN(2, seed=1), FNGS(2, kp=KP, ki=KI, kv=KV, dt=2e-3)
     M = dynamics.mass_matrix(two_link, q)
     h = dynamics.bias_torques(two_link, q, qd)
     with torch.no_grad():
@@ -81,7 +81,8 @@ def test_gradients_reach_every_parameter_through_rollout(two_link, feedforward, 
     plant = make_plant(two_link, friction=())
     ref = sine(time_grid(0.03, 2e-3), dof=2, phase=(0.0, math.pi / 2))  # case 2, 16 control steps
     ff = FFNN(2, activation=feedforward, seed=3, output_scale=0.5)
-    fb = FNGS(2, kp=KP, ki=KI, kv=KV) if feedback == "fngs" else TunablePID([KP, KP], [KI, KI], [KV, KV])
+    fb = (FNGS(2, kp=KP, ki=KI, kv=KV, dt=2e-3) if feedback == "fngs"
+          else TunablePID([KP, KP], [KI, KI], [KV, KV], dt=2e-3))
     ctrl = FNNController(ff, fb, nominal=two_link, nominal_bias=True)
     q0 = ref.q[0] + torch.tensor([[0.006, -0.004]], dtype=F64)  # start off the reference: errors of a few scale units
     qd0 = ref.qd[0] + torch.tensor([[0.05, -0.08]], dtype=F64)
@@ -133,9 +134,9 @@ def coupling_runs(two_link):
     refs = coupling_references()
     runs = {}
     with torch.no_grad():
-        ctrl = FNNController(zero_ffnn(2), FNGS(2, kp=KP, ki=KI, kv=KV), nominal=two_link, nominal_bias=True)
+        ctrl = FNNController(zero_ffnn(2), FNGS(2, kp=KP, ki=KI, kv=KV, dt=2e-3), nominal=two_link, nominal_bias=True)
         runs["proposed"] = simulate(plant, ctrl, refs, dt=2e-3)
-        runs["mrgs"] = simulate(plant, ModelReferencedGS(two_link, kp=KP, ki=KI, kv=KV), refs, dt=2e-3)
+        runs["mrgs"] = simulate(plant, ModelReferencedGS(two_link, kp=KP, ki=KI, kv=KV, dt=2e-3), refs, dt=2e-3)
     return runs
 
 
@@ -154,7 +155,7 @@ def test_zero_weight_ffnn_is_no_ffnn(two_link, coupling_runs):
     plant = make_plant(two_link, friction=())
     refs = coupling_references(horizon=0.06)
     with torch.no_grad():
-        ctrl = FNNController(None, FNGS(2, kp=KP, ki=KI, kv=KV), nominal=two_link, nominal_bias=True)
+        ctrl = FNNController(None, FNGS(2, kp=KP, ki=KI, kv=KV, dt=2e-3), nominal=two_link, nominal_bias=True)
         traj = simulate(plant, ctrl, refs, dt=2e-3)
     torch.testing.assert_close(traj.q, coupling_runs["proposed"].q[:traj.q.shape[0]], rtol=0, atol=1e-15)
 
@@ -180,7 +181,7 @@ def test_servo_mode_adds_feedforward_and_feedback(one_link):
         ff.w2.zero_()
         ff.w1[0, 0] = torch.tensor([1.0, kv / kp, 0.149 / kp], dtype=F64)
         ff.w2[0, 0] = 1.0
-    ctrl = FNNController(ff, FNGS(1, kp=2.0, ki=1.0, kv=0.1), mode="servo", nominal=one_link)
+    ctrl = FNNController(ff, FNGS(1, kp=2.0, ki=1.0, kv=0.1, dt=2e-3), mode="servo", nominal=one_link)
     with torch.no_grad():
         traj = simulate(plant, ctrl, ref, dt=1e-3)
     torch.testing.assert_close(traj.u, traj.info["u_ff"] + traj.info["u_fb"], rtol=0, atol=0)
@@ -194,19 +195,19 @@ def test_servo_mode_adds_feedforward_and_feedback(one_link):
 def test_fnn_controller_argument_errors(two_link, one_link):
     with pytest.raises(ValueError,
                        match=r"parts disagree on the number of joints: \{'feedback': 2, 'feedforward': 1\}"):
-        FNNController(FFNN(1), FNGS(2))
+        FNNController(FFNN(1), FNGS(2, dt=2e-3))
     with pytest.raises(ValueError, match=r"parts disagree on the number of joints: \{'feedback': 1, 'nominal': 2\}"):
-        FNNController(None, FNGS(1), nominal=two_link)
+        FNNController(None, FNGS(1, dt=2e-3), nominal=two_link)
     with pytest.raises(ValueError, match=r"\{'feedback': 2, 'feedforward': 2, 'nominal': 1\}"):
-        FNNController(FFNN(2), FNGS(2), nominal=one_link)
+        FNNController(FFNN(2), FNGS(2, dt=2e-3), nominal=one_link)
     with pytest.raises(ValueError, match='unknown mode "position"; choose one of torque, servo'):
-        FNNController(FFNN(2), FNGS(2), mode="position")
+        FNNController(FFNN(2), FNGS(2, dt=2e-3), mode="position")
     with pytest.raises(ValueError, match="nominal_bias=True needs a nominal model"):
-        FNNController(FFNN(2), FNGS(2), nominal_bias=True)
+        FNNController(FFNN(2), FNGS(2, dt=2e-3), nominal_bias=True)
     with pytest.raises(ValueError, match="feedback must provide compensate"):
-        FNNController(FFNN(1), PID(1.0, dof=1))
+        FNNController(FFNN(1), PID(1.0, dof=1, dt=2e-3))
     with pytest.raises(ValueError, match="nominal must be a RobotModel or None, got str"):
-        FNNController(FFNN(2), FNGS(2), nominal="two_link")
+        FNNController(FFNN(2), FNGS(2, dt=2e-3), nominal="two_link")
 
 
 def test_simulate_refuses_controller_of_other_dof(one_link):
@@ -214,7 +215,7 @@ def test_simulate_refuses_controller_of_other_dof(one_link):
     ref = sine(time_grid(0.01, 2e-3), dof=1)
     ref2 = sine(time_grid(0.01, 2e-3), dof=2)
     with pytest.raises(ValueError, match="reference has 2 joints"):
-        simulate(plant, FNNController(None, FNGS(2)), ref2)
+        simulate(plant, FNNController(None, FNGS(2, dt=2e-3)), ref2)
     with pytest.raises(ValueError, match="controller integrates with dt = 0.001"):
         simulate(plant, FNNController(None, FNGS(1, dt=1e-3)), ref)
 
@@ -253,7 +254,7 @@ def test_tunable_pid_matches_pid_and_gains_are_squares():
 ])
 def test_tunable_pid_bad_arguments(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        TunablePID(**kwargs)
+        TunablePID(**{"dt": 2e-3, **kwargs})  # the period where the case gives none
 
 
 # -- serialization (TunablePID; generic refusals) -------------------------------------------------------
@@ -279,16 +280,16 @@ def test_tunable_pid_roundtrip_identical_outputs(tmp_path):
 
 
 def test_serialization_refusals():
-    pid = controller_to_dict(TunablePID([1.0, 2.0]))
+    pid = controller_to_dict(TunablePID([1.0, 2.0], dt=2e-3))
     with pytest.raises(ValueError, match="pid controller is for 2 joints, but the robot has 6"):
         controller_from_dict(pid, dof=6)
     with pytest.raises(ValueError, match="expected a 'ffnn' controller, got 'pid'"):
         controller_from_dict(pid, kind="ffnn")
-    wrong_shape = controller_to_dict(TunablePID([1.0, 2.0, 3.0]))
+    wrong_shape = controller_to_dict(TunablePID([1.0, 2.0, 3.0], dt=2e-3))
     wrong_shape["model_args"]["dof"] = 2
     with pytest.raises(ValueError, match=r"'gain_weight' must have shape \(3, 2\), got \(3, 3\)"):
         controller_from_dict(wrong_shape)
-    missing = controller_to_dict(TunablePID([1.0]))
+    missing = controller_to_dict(TunablePID([1.0], dt=2e-3))
     missing["state_dict"].clear()
     with pytest.raises(ValueError, match="'gain_weight' must have shape"):
         controller_from_dict(missing)
@@ -303,15 +304,15 @@ def test_serialization_refusals():
     with pytest.raises(ValueError, match="cannot serialize Linear"):
         controller_to_dict(nn.Linear(2, 2))
     with pytest.raises(ValueError, match="cannot serialize FNNController"):
-        controller_to_dict(FNNController(None, FNGS(1)))
+        controller_to_dict(FNNController(None, FNGS(1, dt=2e-3)))
     with pytest.raises(ValueError, match="model_args.output_limit is a Tensor, not a plain type"):
-        controller_to_dict(FNGS(1, output_limit=torch.tensor(2.0)))
+        controller_to_dict(FNGS(1, output_limit=torch.tensor(2.0), dt=2e-3))
 
 
 def test_saved_file_loads_with_weights_only():
     buf = io.BytesIO()
-    torch.save({"ff": controller_to_dict(FFNN(2, activation="tanh")), "fb": controller_to_dict(FNGS(2)),
-                "pid": controller_to_dict(TunablePID([1.0, 1.0]))}, buf)
+    torch.save({"ff": controller_to_dict(FFNN(2, activation="tanh")), "fb": controller_to_dict(FNGS(2, dt=2e-3)),
+                "pid": controller_to_dict(TunablePID([1.0, 1.0], dt=2e-3))}, buf)
     buf.seek(0)
     data = torch.load(buf, weights_only=True)
     ctrl = FNNController(controller_from_dict(data["ff"], kind="ffnn", dof=2),

@@ -412,7 +412,8 @@ def test_disturbance_held_per_integration_step():
     plant = Plant(robot=robot, friction=(), disturbance=dist)
     control_dt, T = 2e-3, 100
     ref = _zero_ref((T - 1) * control_dt, control_dt, 1, 1)
-    traj = simulate(plant, PID(0.0, dof=1), ref, q0=torch.zeros(1, 1, dtype=F64), qd0=torch.zeros(1, 1, dtype=F64))
+    traj = simulate(plant, PID(0.0, dof=1, dt=2e-3), ref, q0=torch.zeros(1, 1, dtype=F64),
+                    qd0=torch.zeros(1, 1, dtype=F64))
     J, h = float(robot.inertia[0, 0, 0]), 1e-3
     q = v = 0.0
     Q = []
@@ -539,7 +540,7 @@ def test_batch_equals_loop(two_link):
             step(t, dof=2, amplitude=(0.3, -0.2), smoothing=0.05)]
     ref = concat_batch(refs)
     plant = Plant(robot=two_link)
-    ctrl = PID([80.0, 40.0], [10.0, 5.0], [6.0, 3.0])
+    ctrl = PID([80.0, 40.0], [10.0, 5.0], [6.0, 3.0], dt=2e-3)
     batched = simulate(plant, ctrl, ref)
     for b, r in enumerate(refs):
         single = simulate(plant, ctrl, r)
@@ -558,7 +559,7 @@ def test_randomized_plant_batch_equals_individual_plants(two_link):
     plant = randomize_plant(base, B, seed=4, randomization=rand)
     v = rand.sample(B, 4)
     ref = sine(time_grid(0.1, 2e-3), batch=B, dof=2, amplitude=(0.3, 0.2), omega=(6.0, 9.0))
-    ctrl = PID([60.0, 30.0], 0.0, [5.0, 2.0])
+    ctrl = PID([60.0, 30.0], 0.0, [5.0, 2.0], dt=2e-3)
     batched = simulate(plant, ctrl, ref, integrator="semi_implicit")
     outs = []
     for b in range(B):
@@ -588,7 +589,7 @@ def test_locked_puma_matches_one_joint_model():
     control_dt, T = 2e-3, 150
     ref = step(time_grid((T - 1) * control_dt, control_dt), batch=2, dof=1, amplitude=[0.2])
     ref = Reference(ref.t, ref.q * torch.tensor([1.0, -2.0], dtype=F64)[:, None], ref.qd, ref.qdd)
-    ctrl = PID(300.0, 0.0, 30.0, dof=1)
+    ctrl = PID(300.0, 0.0, 30.0, dof=1, dt=2e-3)
     q0 = torch.zeros(2, 1, dtype=F64)
     traj = simulate(plant, ctrl, ref, q0=q0, qd0=q0)
     a = puma.actuators
@@ -616,7 +617,7 @@ def test_locked_puma_matches_one_joint_model():
 def _noisy_run(two_link, seed, **plant_kwargs):
     plant = Plant(robot=two_link, **plant_kwargs)
     ref = sine(time_grid(0.1, 2e-3), batch=4, dof=2, amplitude=(0.2, 0.1), omega=(5.0, 8.0))
-    ctrl = Recorder(PID([50.0, 30.0], 0.0, [5.0, 3.0]))
+    ctrl = Recorder(PID([50.0, 30.0], 0.0, [5.0, 3.0], dt=2e-3))
     traj = simulate(plant, ctrl, ref, integrator="semi_implicit", seed=seed)
     return traj, ctrl
 
@@ -705,7 +706,7 @@ def _bad_cases(robot):
     t2 = time_grid(0.02, 2e-3)
     ref = sine(t2, batch=2, dof=2)
     plant = Plant(robot=robot)
-    pid = PID(1.0, dof=2)
+    pid = PID(1.0, dof=2, dt=2e-3)
     z = torch.zeros(2, 2, dtype=F64)
     cases = [
         ("unknown integrator", dict(integrator="rk45"),
@@ -720,7 +721,8 @@ def _bad_cases(robot):
          r"controller integrates with dt = 0.004 s but the control period is 0.002"),
         ("reference dof", dict(reference=sine(t2, batch=2, dof=3)),
          "reference has 3 joints but the plant 'two_link' has 2"),
-        ("controller dof", dict(controller=PID(1.0, dof=3)), "controller has 3 joints but the plant 'two_link' has 2"),
+        ("controller dof", dict(controller=PID(1.0, dof=3, dt=2e-3)),
+         "controller has 3 joints but the plant 'two_link' has 2"),
         ("q0 shape", dict(q0=torch.zeros(2, dtype=F64)), r"q0 must have shape \(2, 2\), got \(2,\)"),
         ("q0 batch", dict(q0=torch.zeros(3, 2, dtype=F64)), r"q0 must have shape \(2, 2\), got \(3, 2\)"),
         ("qd0 shape", dict(qd0=torch.zeros(2, 1, dtype=F64)), r"qd0 must have shape \(2, 2\), got \(2, 1\)"),
@@ -768,7 +770,7 @@ def test_simulate_rejects_bad_input(two_link, case):
 
 def test_trajectory_helpers(two_link):
     ref = sine(time_grid(0.01, 2e-3), batch=1, dof=2)
-    traj = simulate(Plant(robot=two_link), PID([10.0, 10.0], 0.0, 1.0), ref, q0=torch.zeros(1, 2, dtype=F64))
+    traj = simulate(Plant(robot=two_link), PID([10.0, 10.0], 0.0, 1.0, dt=2e-3), ref, q0=torch.zeros(1, 2, dtype=F64))
     assert isinstance(traj, Trajectory)
     torch.testing.assert_close(traj.error, traj.q_ref - traj.q, rtol=0, atol=0)
     assert set(traj.info) == {"Kp", "Ki", "Kd"} and traj.info["Kp"].shape == (6, 1, 2)

@@ -91,11 +91,11 @@ def test_simulate_equals_a_loop_of_control_step(two_link):
         t_fine = torch.arange(2 * T, dtype=F64) * dt
         dist = plant.disturbance.sample(t_fine, B, n).reshape(T, 2, B, n)
         state = LoopState(ref.q[0], ref.qd[0], pid.init_state((B,)), ref.q[0])
-        timing = Timing(dt, 2e-3)
+        timing = Timing(dt, 2e-3, "rk4")
         qs, us = [], []
         for k in range(T):
             inputs = StepInputs((ref.q[k], ref.qd[k], ref.qdd[k]), noise_q[k], noise_qd[k], dist[k])
-            state, rec = control_step(plant, pid, state, inputs, timing, "rk4")
+            state, rec = control_step(plant, pid, state, inputs, timing)
             qs.append(rec.q)
             us.append(rec.u)
     assert torch.equal(traj.q, torch.stack(qs)) and torch.equal(traj.u, torch.stack(us))
@@ -266,12 +266,12 @@ def test_choose_checkpoint_every_closed_form(monkeypatch):
 def test_estimate_step_memory_scales_with_batch(two_link):
     plant = make_plant(two_link, "torque")
     pid = _pid()
-    timing = Timing(1e-3, 2e-3)
+    timing = Timing(1e-3, 2e-3, "rk4")
 
     def bytes_at(B):
         z = torch.zeros(B, 2, dtype=F64)
         state = LoopState(z, z, pid.init_state((B,)), None)
-        return estimate_step_memory(plant, pid, state, StepInputs((z, z, z)), timing, "rk4")
+        return estimate_step_memory(plant, pid, state, StepInputs((z, z, z)), timing)
 
     small, large = bytes_at(8), bytes_at(128)  # both below the large-batch layouts' thresholds
     assert small > 0 and 10 < large / small < 17  # O(B): graph tensors, plus a few batch-free constants

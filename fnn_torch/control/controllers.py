@@ -8,8 +8,9 @@ The interface (SPEC §5) is functional, so rollouts are batched and differentiab
 ``ref = (q_d, qd_d, qdd_d)`` and ``meas = (q, qd)`` (measured), each (..., n); ``u`` (..., n) is a
 torque command (torque-mode plant) or a position command (servo-mode plant); ``info`` is a dict
 of diagnostics (gains, rule strengths), each (..., k). ``ctrl.dt`` is the control period (s) the
-controller integrates with; the rollout checks it against its own. Controllers see measurements
-and references, never the plant.
+controller integrates with, required (no default): the registry passes ``Timing.control_dt``
+(:class:`~fnn_torch.sim.timing.Timing`) when it builds one, and the rollout checks it against its own.
+Controllers see measurements and references, never the plant.
 
 Errors are ``e = q_d - q`` (rad) and ``ė = qd_d - qd`` (rad/s).
 """
@@ -140,7 +141,7 @@ class PID(Controller):
 
     FEEDFORWARD = ("none", "position")
 
-    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float = 2e-3, feedforward: str = "none",
+    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float, feedforward: str = "none",
                  integral_limit: float = math.inf, output_limit: float | None = None):
         self.kp = _as_gain(kp, dof, "kp")
         self.dof = self.kp.shape[0]
@@ -184,7 +185,7 @@ class TunablePID(nn.Module):
     (no feed-forward) for use inside :class:`~fnn_torch.control.proposed.FNNController`.
     """
 
-    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float = 2e-3, feedforward: str = "none",
+    def __init__(self, kp, ki=0.0, kd=0.0, *, dof: int | None = None, dt: float, feedforward: str = "none",
                  integral_limit: float = math.inf, output_limit: float | None = None, kd_max: float | None = None):
         super().__init__()
         ref = PID(kp, ki, kd, dof=dof, dt=dt, feedforward=feedforward, integral_limit=integral_limit,
@@ -231,7 +232,7 @@ class ComputedTorque(Controller):
     ``k_v = 2 √k_p`` (eq. 5). Computed as one RNEA: ``τ = RNEA(q, q̇, f')``.
     """
 
-    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, dt: float = 2e-3, integral_limit: float = math.inf):
+    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, dt: float, integral_limit: float = math.inf):
         if not isinstance(robot, RobotModel):
             raise ValueError(f"robot must be the nominal RobotModel, got {type(robot).__name__}")
         self.robot = robot
@@ -273,7 +274,7 @@ class ModelReferencedGS(Controller):
 
     MODES = ("torque", "servo")
 
-    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, mode: str = "torque", dt: float = 2e-3,
+    def __init__(self, robot: RobotModel, kp, ki=0.0, kv=None, *, mode: str = "torque", dt: float,
                  gravity_compensation: bool = True, q_ref=None, integral_limit: float = math.inf):
         if not isinstance(robot, RobotModel):
             raise ValueError(f"robot must be the nominal RobotModel, got {type(robot).__name__}")

@@ -98,7 +98,7 @@ class FNGS(nn.Module):
     kp, ki, kv: initial gains k = w², scalar, per joint (n,) or per rule (n, 9).
     membership: "gaussian" (paper), "bell" or "triangular".
     use_table1: apply the Table 1 masks (False gives every rule a full PID).
-    dt: control period (s), for the integral.
+    dt: control period (s), for the integral (required: the run's ``Timing.control_dt``).
     integral: "positional" (eq. 22, the default) or "incremental" (see the module docstring).
     kv_max: bound on every rule's k_v (units of u per rad/s), None for none (k = w², eq. 29).
     min_width: floor of the membership widths σ (scaled units): bounds how steeply a gain can change
@@ -106,7 +106,7 @@ class FNGS(nn.Module):
     """
 
     def __init__(self, dof: int, *, error_scale=0.01, rate_scale=0.1, kp=1.0, ki=0.0, kv=0.0, centers=(-1.0, 0.0, 1.0),
-                 width: float = 0.5, membership: str = "gaussian", use_table1: bool = True, dt: float = 2e-3,
+                 width: float = 0.5, membership: str = "gaussian", use_table1: bool = True, dt: float,
                  integral_limit: float = math.inf, output_limit: float | None = None, min_width: float = 1e-3,
                  integral: str = "positional", kv_max: float | None = None):
         super().__init__()

@@ -157,7 +157,7 @@ class FuzzyGainPID(nn.Module):
     each (..., n).
     """
 
-    def __init__(self, kp=(1.0, 2.0), kd=None, *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float = 2e-3,
+    def __init__(self, kp=(1.0, 2.0), kd=None, *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float,
                  feedforward: str = "none", integral_limit: float = math.inf, output_limit: float | None = None,
                  defuzzification: str = "singleton", kd_max: float | None = None):
         super().__init__()

@@ -22,7 +22,8 @@ import torch
 
 from ..sim.plant import Plant, randomize_plant
 from ..sim.reference import Reference
-from ..sim.rollout import SimulationError, Trajectory, simulate
+from ..sim.rollout import SimulationError, Trajectory, resolve_timing, simulate
+from ..sim.timing import Timing
 from . import metrics as M
 from . import optimal as O
 from .optimal import optimal_input
@@ -158,9 +159,14 @@ def _undefined(names, dof: int) -> dict[str, list[None]]:
     return {m: [None] * dof for m in names}
 
 
-def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, optimal: dict | None = None,
-                      optimal_cache: dict | None = None, convergence: bool = False, **rollout) -> dict:
+def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, timing: Timing | None = None,
+                      optimal: dict | None = None, optimal_cache: dict | None = None, convergence: bool = False,
+                      **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here).
+
+    ``timing`` is the evaluation's :class:`~fnn_torch.sim.timing.Timing` (the config's ``timing.eval``), or
+    its parts ``dt``, ``control_dt`` (required: the scenario reference is sampled at it) and ``integrator``
+    in ``rollout``, with the rest of :func:`~fnn_torch.sim.rollout.simulate`'s options.
 
     Returns ``{"scenario", "robot", "controllers": {name: {metric: [per joint]}}, "trajectories"}``
     and, when a controller's rollout diverged, ``"diverged": {name: reason}`` (see the module
@@ -175,7 +181,7 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     plant and scenario (the seeds of one experiment): the row is computed once per scenario name and
     reused, since it depends on the plant and the reference only.
 
-    ``convergence=True`` runs every controller again at :func:`convergence_step` of ``dt`` and adds
+    ``convergence=True`` runs every controller again at :func:`convergence_step` of ``timing.dt`` and adds
     ``result["convergence"] = {"dt", "check_dt", "tolerance", "controllers": {name: {"change", "where",
     "converged"}}}``: the largest relative move of a headline metric (:data:`CONVERGENCE_METRICS`); a
     controller that moves by more than :data:`CONVERGENCE_TOLERANCE` gets "not converged" in its status.
@@ -188,23 +194,23 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
             raise ValueError(f"unknown optimal option(s) {unknown}; allowed: {', '.join(OPTIMAL_OPTIONS)}")
         if OPTIMAL in controllers:
             raise ValueError(f"a controller is named {OPTIMAL!r}, the name of the optimal row; rename it")
+    timing = _timing(timing, rollout, "evaluate_scenario")
     plant = scenario_plant(scenario, plant)
     r = plant.robot
-    control_dt = rollout.pop("control_dt", 2e-3)
-    ref = scenario_reference(scenario, r.dof, control_dt, r.dtype, r.device, robot=r)
+    ref = scenario_reference(scenario, r.dof, timing.control_dt, r.dtype, r.device, robot=r)
     result = {"scenario": scenario.name, "robot": r.name, "controllers": {}}
     trajs, diverged = {}, {}
     for name, ctrl in controllers.items():
         result["controllers"][name] = None  # keeps the order; a diverged controller's Nones come below
         context = ""
         try:
-            traj = run_controllers(plant, {name: ctrl}, ref, **rollout)[name]
+            traj = run_controllers(plant, {name: ctrl}, ref, timing=timing, **rollout)[name]
             values = trajectory_metrics(traj, plant, scenario.step)
             if scenario.coupling and r.dof > 1:
                 ci = []
                 for j in range(r.dof):
                     context = f"coupling rollout, joint {j} moving alone"
-                    alone = run_controllers(plant, {name: ctrl}, _held(ref, j), **rollout)[name]
+                    alone = run_controllers(plant, {name: ctrl}, _held(ref, j), timing=timing, **rollout)[name]
                     others = [i for i in range(r.dof) if i != j]
                     amp = (ref.q[..., others].amax(0) - ref.q[..., others].amin(0)).amax(-1) / 2  # (B,)
                     ci.append(M.coupling_index(traj.error[..., j], alone.error[..., j], amp))
@@ -215,10 +221,9 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
         result["controllers"][name] = M.summarize(values)
         trajs[name] = traj
     if convergence:
-        _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout)
+        _add_convergence(result, trajs, scenario, plant, ref, controllers, timing, rollout)
     if optimal is not None:
-        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), control_dt, rollout,
-                     optimal_cache)
+        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), timing, rollout, optimal_cache)
     if diverged:
         names = _metric_names(scenario, plant, ref)
         for name in diverged:
@@ -229,15 +234,24 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, op
     return result
 
 
-def _add_convergence(result, trajs, scenario, plant, ref, controllers, control_dt, rollout) -> None:
+def _timing(timing: Timing | None, rollout: dict, where: str) -> Timing:
+    """The evaluation's Timing: ``timing``, or its parts popped from ``rollout`` (``control_dt`` required)."""
+    parts = {k: rollout.pop(k) for k in ("dt", "control_dt", "integrator") if k in rollout}
+    if timing is None and parts.get("control_dt") is None:
+        raise ValueError(f"{where} needs the control period the scenario reference is sampled at: "
+                         "give timing=Timing(dt, control_dt, integrator) or control_dt=")
+    return resolve_timing(timing, **parts, where=where)
+
+
+def _add_convergence(result, trajs, scenario, plant, ref, controllers, timing: Timing, rollout) -> None:
     """Every finished controller again at the check step; its largest headline-metric move (see evaluate_scenario)."""
-    dt = rollout.get("dt", 1e-3)
-    check_dt = convergence_step(dt, control_dt)
+    dt = timing.dt
+    check = timing.replace(dt=convergence_step(dt, timing.control_dt))
+    check_dt = check.dt
     out = {}
     for name in trajs:
         try:
-            traj = run_controllers(plant, {name: controllers[name]}, ref,
-                                   **{**rollout, "dt": check_dt, "control_dt": control_dt})[name]
+            traj = run_controllers(plant, {name: controllers[name]}, ref, timing=check, **rollout)[name]
             change, where = _metric_change(result["controllers"][name],
                                            M.summarize(trajectory_metrics(traj, plant, scenario.step)))
         except SimulationError:
@@ -246,18 +260,18 @@ def _add_convergence(result, trajs, scenario, plant, ref, controllers, control_d
     result["convergence"] = {"dt": dt, "check_dt": check_dt, "tolerance": CONVERGENCE_TOLERANCE, "controllers": out}
 
 
-def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, control_dt, rollout, cache=None) -> None:
+def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, timing: Timing, rollout, cache=None) -> None:
     """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
     rmse = mean_rmse({n: v for n, v in result["controllers"].items() if n in trajs})
     start = min(rmse, key=rmse.get) if rmse else None
-    timing = {k: rollout[k] for k in ("dt", "integrator", "q0", "qd0", "seed") if k in rollout}
+    initial = {k: rollout[k] for k in ("q0", "qd0", "seed") if k in rollout}
     result["controllers"][OPTIMAL] = None
     try:
         if cache is not None and scenario.name in cache:
             found, start = cache[scenario.name]
         else:
-            found = optimal_input(plant, ref, control_dt=control_dt,
-                                  warm_start=None if start is None else trajs[start].u, **timing, **options)
+            found = optimal_input(plant, ref, dt=timing.dt, control_dt=timing.control_dt, integrator=timing.integrator,
+                                  warm_start=None if start is None else trajs[start].u, **initial, **options)
             if cache is not None:
                 cache[scenario.name] = (found, start)
     except SimulationError as exc:
@@ -286,14 +300,16 @@ def _add_status(result: dict, ref: Reference) -> None:
             result["status"][name] = note if result["status"][name] == "ok" else f"{result['status'][name]}; {note}"
 
 
-def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, **rollout) -> dict:
+def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, *, timing: Timing | None = None,
+                    **rollout) -> dict:
     """The grid payload × friction scale × inertia scale, every point one batch element of one rollout.
 
     ``grid``: ``{axis: [values]}`` for each of :data:`GRID_AXES`. Returns the evaluate_scenario
     layout (no trajectories) plus ``"grid": {"points": [{axis: value}], "rmse": {name: [per
     point, mean over joints]}}``. A controller that diverges at any grid point is listed under
     ``"diverged"`` (the reason names the point), has ``None`` metrics and no ``grid["rmse"]``
-    entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly none).
+    entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly none). ``timing`` (or its
+    parts in ``rollout``) as in :func:`evaluate_scenario`.
     """
     missing = [k for k in GRID_AXES if k not in grid]
     if missing:
@@ -302,8 +318,8 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
     axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
     points = torch.cartesian_prod(*(torch.tensor(v, dtype=torch.float64) for v in axes.values()))  # (P, 3)
     batched = randomize_plant(plant, points.shape[0], values={k: points[:, i] for i, k in enumerate(axes)})
-    control_dt = rollout.pop("control_dt", 2e-3)
-    ref = scenario_reference(scenario, plant.dof, control_dt, plant.robot.dtype, plant.robot.device,
+    timing = _timing(timing, rollout, "robustness_grid")
+    ref = scenario_reference(scenario, plant.dof, timing.control_dt, plant.robot.dtype, plant.robot.device,
                              batch=points.shape[0], robot=plant.robot)
     point_dicts = [dict(zip(axes, p)) for p in points.tolist()]
     result = {"scenario": scenario.name, "robot": plant.robot.name, "controllers": {},
@@ -312,7 +328,7 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
     for name, ctrl in controllers.items():
         result["controllers"][name] = None
         try:
-            traj = run_controllers(batched, {name: ctrl}, ref, **rollout)[name]
+            traj = run_controllers(batched, {name: ctrl}, ref, timing=timing, **rollout)[name]
         except SimulationError as exc:
             point = f"grid point {point_dicts[exc.batch]}" if exc.batch is not None else ""
             diverged[name] = divergence_reason(name, scenario.name, exc, point)

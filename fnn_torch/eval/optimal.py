@@ -84,10 +84,18 @@ from dataclasses import dataclass, field
 import torch
 
 from ..learn.training import ffnn_targets
-from ..sim.integrators import get_integrator
 from ..sim.plant import Plant
 from ..sim.reference import Reference
-from ..sim.rollout import LoopState, SimulationError, StepInputs, Timing, Trajectory, control_step, simulate
+from ..sim.rollout import (
+    LoopState,
+    SimulationError,
+    StepInputs,
+    Timing,
+    Trajectory,
+    control_step,
+    resolve_timing,
+    simulate,
+)
 
 __all__ = ["OpenLoop", "OptimalResult", "optimal_input", "flat_input", "input_box", "METHODS"]
 
@@ -221,7 +229,6 @@ def optimal_input(
     docstring; ``q0``/``qd0``/``seed`` passed to the final rollout. See the module docstring for
     what the result bounds.
     """
-    get_integrator(integrator)
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.sim.reference.Reference, got {type(reference).__name__}")
     if not isinstance(plant, Plant):
@@ -242,9 +249,8 @@ def optimal_input(
     T, B, n = reference.q.shape
     if n != plant.dof:
         raise ValueError(f"reference has {n} joints but the plant {robot.name!r} has {plant.dof}")
-    ref_dt = reference.dt if T > 1 else (control_dt or 2e-3)
-    control_dt = ref_dt if control_dt is None else control_dt
-    timing = Timing(dt, control_dt)  # validates both
+    timing = resolve_timing(dt=dt, control_dt=control_dt, integrator=integrator,
+                            grid_dt=reference.dt if T > 1 else None, where="optimal_input")  # validates all three
     if warm_start is not None:
         if not isinstance(warm_start, torch.Tensor) or tuple(warm_start.shape) != (T, B, n):
             shape = tuple(warm_start.shape) if isinstance(warm_start, torch.Tensor) else type(warm_start).__name__
@@ -261,7 +267,7 @@ def optimal_input(
     ideal = {"disturbance": None, "sensor_noise": 0.0, "velocity_noise": 0.0, "quantization": 0.0, "backlash": 0.0}
     same = all(getattr(plant, k) == v for k, v in ideal.items())
     model = plant if same else dataclasses.replace(plant, **ideal)
-    opt = _Optimiser(model, reference, timing, integrator, input_box(model), q0, qd0)
+    opt = _Optimiser(model, reference, timing, input_box(model), q0, qd0)
     starts = {"flat": flat_input(model, reference)}
     if warm_start is not None:
         starts["controller"] = warm_start
@@ -280,8 +286,8 @@ def optimal_input(
         final = dataclasses.replace(traj.detach(), info={})
     else:
         with torch.no_grad():
-            final = simulate(plant, OpenLoop(u, timing.control_dt), reference, dt=timing.dt,
-                             control_dt=timing.control_dt, integrator=integrator, q0=q0, qd0=qd0, seed=seed)
+            final = simulate(plant, OpenLoop(u, timing.control_dt), reference, timing=timing, q0=q0, qd0=qd0,
+                             seed=seed)
         opt.rollouts += 1
     return OptimalResult(u=u, trajectory=final, iterations=iterations, converged=converged, loss_history=history,
                          method=method, warm_start=best_name, tolerance=float(tolerance), rollouts=opt.rollouts)
@@ -290,8 +296,8 @@ def optimal_input(
 class _Optimiser:
     """The refinement methods on one model plant, reference and timing (private)."""
 
-    def __init__(self, model: Plant, reference: Reference, timing: Timing, integrator: str, box, q0, qd0):
-        self.model, self.ref, self.timing, self.integrator = model, reference, timing, integrator
+    def __init__(self, model: Plant, reference: Reference, timing: Timing, box, q0, qd0):
+        self.model, self.ref, self.timing = model, reference, timing
         self.box, self.q0, self.qd0 = box, q0, qd0
         self.rollouts = 0
 
@@ -302,8 +308,7 @@ class _Optimiser:
         self.rollouts += 1
         try:
             with torch.no_grad():
-                return simulate(self.model, ctrl, self.ref, dt=self.timing.dt, control_dt=self.timing.control_dt,
-                                integrator=self.integrator, q0=self.q0, qd0=self.qd0)
+                return simulate(self.model, ctrl, self.ref, timing=self.timing, q0=self.q0, qd0=self.qd0)
         except SimulationError:
             return None
 
@@ -368,8 +373,7 @@ class _Optimiser:
         zero = torch.zeros_like(q)
         with torch.enable_grad():
             state = LoopState(q, qd, ctrl.init_state())
-            after, _ = control_step(self.model, ctrl, state, StepInputs((zero, zero, zero)), self.timing,
-                                    self.integrator)
+            after, _ = control_step(self.model, ctrl, state, StepInputs((zero, zero, zero)), self.timing)
             x_next = torch.cat([after.q, after.qd], -1)  # (T-1, B, 2n)
             A = q.new_empty(*q.shape[:-1], 2 * n, 2 * n)
             Bu = q.new_empty(*q.shape[:-1], 2 * n, n)

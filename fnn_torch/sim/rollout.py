@@ -14,7 +14,8 @@ parameters, plant parameters and initial state; ``truncate_every`` (truncated BP
 checkpoint segment) bound the memory of long horizons.
 
 Shapes: trajectories are time-first, (T, B, n), with T the number of control instants.
-Timing: :class:`Timing` holds the integration step and the control period, validated once.
+Timing: a :class:`~fnn_torch.sim.timing.Timing` (integration step, control period, integrator), validated once;
+:func:`simulate` takes it as ``timing=`` or builds it from ``dt``, ``control_dt`` and ``integrator``.
 """
 
 from __future__ import annotations
@@ -28,13 +29,14 @@ from typing import NamedTuple
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from .integrators import INTEGRATORS, get_integrator
+from .integrators import INTEGRATORS
 from .plant import Plant
 from .reference import Reference
+from .timing import Timing
 
 __all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
            "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling",
-           "estimate_step_memory", "choose_checkpoint_every", "step_jacobian", "spectral_radii"]
+           "estimate_step_memory", "choose_checkpoint_every", "step_jacobian", "spectral_radii", "resolve_timing"]
 
 
 class SimulationError(FloatingPointError):
@@ -77,33 +79,8 @@ class Trajectory:
 
 
 # ---------------------------------------------------------------------------------------------
-# Timing, state, inputs
+# State, inputs
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Timing:
-    """Integration step ``dt`` and control period ``control_dt`` (s); the period is a whole multiple of the step."""
-
-    dt: float = 1e-3  # s, integration step
-    control_dt: float = 2e-3  # s, control period (zero-order hold)
-
-    def __post_init__(self):
-        if not (isinstance(self.dt, (int, float)) and self.dt > 0 and math.isfinite(self.dt)):
-            raise ValueError(f"integration step dt must be a positive number of seconds, got {self.dt}")
-        if not (isinstance(self.control_dt, (int, float)) and self.control_dt > 0 and math.isfinite(self.control_dt)):
-            raise ValueError(f"control period control_dt must be a positive number of seconds, got {self.control_dt}")
-        ratio = self.control_dt / self.dt
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
-            raise ValueError(f"control period {self.control_dt} s is not a whole multiple of the integration step "
-                             f"{self.dt} s")
-        object.__setattr__(self, "dt", float(self.dt))
-        object.__setattr__(self, "control_dt", float(self.control_dt))
-
-    @property
-    def substeps(self) -> int:
-        """Integration steps per control period."""
-        return round(self.control_dt / self.dt)
-
-
 class LoopState(NamedTuple):
     """Closed-loop state between control instants."""
 
@@ -144,13 +121,13 @@ class Record(NamedTuple):
 # The step
 # ---------------------------------------------------------------------------------------------
 def control_step(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
-                 integrator: str = "rk4", friction=None) -> tuple[LoopState, Record]:
-    """One control interval: measure, control, then hold u for ``timing.substeps`` integration steps.
+                 friction=None) -> tuple[LoopState, Record]:
+    """One control interval: measure, control, then hold u for ``timing.substeps`` steps of ``timing.integrator``.
 
     Pure (no side effects, no checks): ``simulate``, the compiled chunks and the benchmarks all
     run this function. ``friction`` is ``plant.friction_params()``, hoisted by the caller.
     """
-    step = INTEGRATORS[integrator]
+    step = INTEGRATORS[timing.integrator]
     friction = plant.friction_params() if friction is None else friction
     q, qd = state.q, state.qd
     q_m, qd_m, encoder = plant.measure(q, qd, inputs.noise_q, inputs.noise_qd, state.encoder)
@@ -166,12 +143,12 @@ def control_step(plant: Plant, controller, state: LoopState, inputs: StepInputs,
     return LoopState(q_next, qd_next, cstate, encoder), Record(q, qd, qdd_k, u, tau_k, q_m, info)
 
 
-def run_steps(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing, integrator: str = "rk4",
+def run_steps(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
               friction=None) -> tuple[LoopState, Record]:
     """``K = len(inputs.ref[0])`` control steps in a row; records stacked (K, B, n). The compiled unit."""
     records = []
     for k in range(inputs.ref[0].shape[0]):
-        state, rec = control_step(plant, controller, state, inputs.at(k), timing, integrator, friction)
+        state, rec = control_step(plant, controller, state, inputs.at(k), timing, friction)
         records.append(rec)
     return state, _stack(records)
 
@@ -206,7 +183,7 @@ def _flat_state(state: LoopState) -> tuple[torch.Tensor, list[str]]:
 
 
 def step_jacobian(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
-                  integrator: str = "rk4", friction=None) -> torch.Tensor:
+                  friction=None) -> torch.Tensor:
     """∂x_{k+1}/∂x_k (B, d, d) of one :func:`control_step`, x = (q, q̇, controller state) (B, d).
 
     The closed loop sampled at the control period is x_{k+1} = Φ(x_k): its Jacobian's spectral radius
@@ -223,7 +200,7 @@ def step_jacobian(plant: Plant, controller, state: LoopState, inputs: StepInputs
         sizes = [n, n] + [state.controller[k].shape[-1] for k in keys]
         parts = torch.split(x, sizes, -1)
         start = LoopState(parts[0], parts[1], dict(zip(keys, parts[2:])), state.encoder)
-        new, _ = control_step(plant, controller, start, inputs, timing, integrator, friction)
+        new, _ = control_step(plant, controller, start, inputs, timing, friction)
         y, _ = _flat_state(new)
         rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=i < y.shape[-1] - 1, allow_unused=True)[0]
                 for i in range(y.shape[-1])]
@@ -241,9 +218,8 @@ def spectral_radii(plant: Plant, controller, reference: Reference, *, dt: float,
     """
     if not (isinstance(every, int) and every >= 1):
         raise ValueError(f"every must be a positive integer number of control steps, got {every!r}")
-    get_integrator(integrator)
     T, B, n = reference.q.shape
-    timing = Timing(dt, reference.dt if control_dt is None else control_dt)
+    timing = Timing(dt, reference.dt if control_dt is None else control_dt, integrator)
     friction = plant.friction_params()
     q = reference.q[0] if q0 is None else q0
     state = LoopState(q, reference.qd[0], controller.init_state((B,), dtype=q.dtype, device=q.device),
@@ -253,13 +229,12 @@ def spectral_radii(plant: Plant, controller, reference: Reference, *, dt: float,
         for k in range(T):
             inputs = StepInputs(tuple(r[k] for r in (reference.q, reference.qd, reference.qdd)))
             if k % every == 0:
-                eig = torch.linalg.eigvals(step_jacobian(plant, controller, state, inputs, timing, integrator,
-                                                         friction))  # (B, d)
+                eig = torch.linalg.eigvals(step_jacobian(plant, controller, state, inputs, timing, friction))  # (B, d)
                 times.append(float(reference.t[k]))
                 radius.append(eig.abs().amax(-1))
                 min_real.append(torch.where(eig.imag.abs() < 1e-12, eig.real, torch.full_like(eig.real, math.inf))
                                 .amin(-1))
-            state, _ = control_step(plant, controller, state, inputs, timing, integrator, friction)
+            state, _ = control_step(plant, controller, state, inputs, timing, friction)
             state = _detach(state)
     return {"t": torch.tensor(times, dtype=torch.float64), "radius": torch.stack(radius),
             "min_real": torch.stack(min_real)}
@@ -325,25 +300,25 @@ def _compiled_run_steps(device: torch.device):
     return _COMPILED[key]
 
 
-def _structure(plant: Plant, controller, state: LoopState, integrator: str, K: int) -> tuple:
+def _structure(plant: Plant, controller, state: LoopState, timing: Timing, K: int) -> tuple:
     q = state.q
-    return (type(controller).__name__, plant.robot.name, plant.mode, plant.friction, integrator, K, tuple(q.shape),
-            q.dtype, q.device.type, torch.is_grad_enabled())
+    return (type(controller).__name__, plant.robot.name, plant.mode, plant.friction, timing.integrator, K,
+            tuple(q.shape), q.dtype, q.device.type, torch.is_grad_enabled())
 
 
 # ---------------------------------------------------------------------------------------------
 # Memory
 # ---------------------------------------------------------------------------------------------
 def estimate_step_memory(plant: Plant, controller, state: LoopState, inputs: StepInputs, timing: Timing,
-                         integrator: str = "rk4", friction=None) -> int:
+                         friction=None) -> int:
     """Bytes the autograd graph keeps per control step (saved tensors of one eager step, storages counted once).
 
     The probe's state requires grad, as every state after the first does in a training rollout.
     """
-    return _probe_step(plant, controller, state, inputs, timing, integrator, friction)[0]
+    return _probe_step(plant, controller, state, inputs, timing, friction)[0]
 
 
-def _probe_step(plant, controller, state, inputs, timing, integrator, friction) -> tuple[int, Record]:
+def _probe_step(plant, controller, state, inputs, timing, friction) -> tuple[int, Record]:
     """(saved bytes of one control step, its record), from one eager step under saved-tensor hooks."""
     seen: dict[tuple, int] = {}
     grad = lambda x: None if x is None else x.detach().clone().requires_grad_(x.is_floating_point())  # noqa: E731
@@ -357,7 +332,7 @@ def _probe_step(plant, controller, state, inputs, timing, integrator, friction) 
         return t
 
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        _, record = control_step(plant, controller, state, inputs, timing, integrator, friction)
+        _, record = control_step(plant, controller, state, inputs, timing, friction)
     return sum(seen.values()), record
 
 
@@ -412,9 +387,10 @@ def simulate(
     controller,
     reference: Reference,
     *,
-    dt: float = 1e-3,
+    timing: Timing | None = None,
+    dt: float | None = None,
     control_dt: float | None = None,
-    integrator: str = "rk4",
+    integrator: str | None = None,
     q0: torch.Tensor | None = None,
     qd0: torch.Tensor | None = None,
     truncate_every: int | None = None,
@@ -427,9 +403,11 @@ def simulate(
 ) -> Trajectory:
     """Run ``controller`` on ``plant`` along ``reference`` and return the :class:`Trajectory`.
 
-    ``reference`` is sampled at the control instants; its spacing is the control period
-    ``control_dt`` (default 2 ms in the paper), which must be a whole multiple of the integration
-    step ``dt`` (default 1 ms). ``q0``/``qd0`` (B, n) default to the reference's first sample.
+    ``timing`` (:class:`~fnn_torch.sim.timing.Timing`) gives the integration step, the control period
+    and the integrator; without it they are ``dt`` (default 1 ms), ``control_dt`` and ``integrator``
+    (default rk4), never both. ``reference`` is sampled at the control instants: a missing control
+    period is its spacing (a one-sample reference: the controller's ``dt``; else an error).
+    ``q0``/``qd0`` (B, n) default to the reference's first sample.
     ``truncate_every=K`` detaches the state every K control steps (truncated BPTT);
     ``checkpoint_every=K`` recomputes each K-step segment in the backward pass instead of
     storing it; ``memory_budget`` (bytes) picks ``checkpoint_every`` so the backward fits
@@ -438,7 +416,6 @@ def simulate(
     (eager fallback with a warning if compilation fails); ``"auto"`` decides by
     :func:`worth_compiling` for this rollout's length. ``seed`` draws the sensor noise.
     """
-    get_integrator(integrator)
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.sim.reference.Reference, got {type(reference).__name__}")
     robot = plant.robot
@@ -447,12 +424,11 @@ def simulate(
         raise ValueError(f"reference has {n} joints but the plant {robot.name!r} has {plant.dof}")
     if getattr(controller, "dof", n) != n:
         raise ValueError(f"controller has {controller.dof} joints but the plant {robot.name!r} has {n}")
-    ref_dt = reference.dt if T > 1 else (control_dt or getattr(controller, "dt", 2e-3))
-    control_dt = ref_dt if control_dt is None else control_dt
-    if abs(control_dt - ref_dt) > 1e-9 * max(1.0, ref_dt):
-        raise ValueError(f"control_dt = {control_dt} s but the reference is sampled every {ref_dt} s; "
+    grid_dt = reference.dt if T > 1 else getattr(controller, "dt", None)  # a one-sample reference has no grid
+    timing = resolve_timing(timing, dt=dt, control_dt=control_dt, integrator=integrator, grid_dt=grid_dt)
+    if T > 1 and abs(timing.control_dt - grid_dt) > 1e-9 * max(1.0, grid_dt):
+        raise ValueError(f"control_dt = {timing.control_dt} s but the reference is sampled every {grid_dt} s; "
                          "sample the reference at the control period")
-    timing = Timing(dt, control_dt)
     ctrl_dt = getattr(controller, "dt", timing.control_dt)
     if abs(ctrl_dt - timing.control_dt) > 1e-9:
         raise ValueError(f"controller integrates with dt = {ctrl_dt} s but the control period is {timing.control_dt} s")
@@ -493,11 +469,11 @@ def simulate(
                       q.to(dtype) if plant.backlash > 0 else None)
 
     if memory_budget is not None and checkpoint_every is None and torch.is_grad_enabled():
-        step_bytes, rec = _probe_step(plant, controller, state, inputs.at(0), timing, integrator, friction)
+        step_bytes, rec = _probe_step(plant, controller, state, inputs.at(0), timing, friction)
         seg = truncate_every or T
         checkpoint_every = choose_checkpoint_every(seg, step_bytes, _nbytes(state), _nbytes(rec), int(memory_budget))
 
-    runner = _Runner(plant, controller, timing, integrator, friction, compile, chunk or int(COMPILE_OPTIONS["chunk"]))
+    runner = _Runner(plant, controller, timing, friction, compile, chunk or int(COMPILE_OPTIONS["chunk"]))
     records = []
     k = 0
     while k < T:
@@ -521,23 +497,44 @@ def simulate(
                       qdd_ref=reference.qdd, u=rec.u, tau=rec.tau, q_meas=rec.q_meas, info=rec.info)
 
 
+def resolve_timing(timing: Timing | None = None, *, dt: float | None = None, control_dt: float | None = None,
+                   integrator: str | None = None, grid_dt: float | None = None, where: str = "simulate") -> Timing:
+    """The Timing of a call that takes ``timing=`` or its parts (simulate, evaluate_scenario, optimal_input).
+
+    ``timing`` alone, or ``Timing(dt, control_dt, integrator)`` with ``dt`` 1 ms and ``integrator`` rk4 when
+    not given, and a missing ``control_dt`` taken from ``grid_dt`` (the reference's spacing); with neither
+    it is an error, never a default period.
+    """
+    if timing is not None:
+        given = [k for k, v in (("dt", dt), ("control_dt", control_dt), ("integrator", integrator)) if v is not None]
+        if given:
+            raise ValueError(f"{where} got timing= and {', '.join(k + '=' for k in given)}; give the Timing alone or "
+                             "its parts")
+        if not isinstance(timing, Timing):
+            raise ValueError(f"timing must be a fnn_torch.sim.timing.Timing, got {type(timing).__name__}")
+        return timing
+    control_dt = grid_dt if control_dt is None else control_dt
+    if control_dt is None:
+        raise ValueError(f"{where} has no control period: give control_dt= or timing=")
+    return Timing(1e-3 if dt is None else dt, control_dt, "rk4" if integrator is None else integrator)
+
+
 class _Runner:
     """Runs a segment as chunks of K control steps, compiled (``compile=True``) or eager; the remainder eager."""
 
-    def __init__(self, plant, controller, timing, integrator, friction, compile: bool, chunk: int):
-        self.plant, self.controller, self.timing = plant, controller, timing
-        self.integrator, self.friction = integrator, friction
+    def __init__(self, plant, controller, timing, friction, compile: bool, chunk: int):
+        self.plant, self.controller, self.timing, self.friction = plant, controller, timing, friction
         self.compile, self.chunk = compile, chunk
 
     def eager(self, state, inputs):
-        return run_steps(self.plant, self.controller, state, inputs, self.timing, self.integrator, self.friction)
+        return run_steps(self.plant, self.controller, state, inputs, self.timing, self.friction)
 
     def compiled(self, state, inputs):
-        key = _structure(self.plant, self.controller, state, self.integrator, inputs.ref[0].shape[0])
+        key = _structure(self.plant, self.controller, state, self.timing, inputs.ref[0].shape[0])
         if key not in _COMPILE_FAILED:
             fn = _compiled_run_steps(state.q.device)
             try:
-                return fn(self.plant, self.controller, state, inputs, self.timing, self.integrator, self.friction)
+                return fn(self.plant, self.controller, state, inputs, self.timing, self.friction)
             except _STOP_RECOMPUTATION:  # checkpointing's early stop of a recomputation: control flow, not a failure
                 raise
             except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to the same eager code

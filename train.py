@@ -32,7 +32,7 @@ from torch.utils.tensorboard import SummaryWriter
 from fnn_torch.control.registry import build_pid, compared_controllers, controller_spec
 from fnn_torch.eval.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
 from fnn_torch.run.cli import run_cli, save_config_dir
-from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, validate
+from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, eval_timing, validate
 from fnn_torch.run.rundir import RunDir, removed_if_left_empty
 from fnn_torch.run.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
 from fnn_torch.schema import ConfigError
@@ -116,13 +116,11 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
                 return float("nan")
 
             # -- evaluation on the default scenario (the evaluator's code path)
-            controllers = compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn,
+            controllers = compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn,
                                                pid if tune_baseline else main, fgs_pid if tune_fgs else main)
             eval_scenario = dataclasses.replace(scenario, horizon=trainer["eval_horizon"])
-            result = evaluate_scenario(eval_scenario, exp.plant, controllers, dt=trainer["eval_dt"],
-                                       control_dt=exp.control_dt,
-                                       integrator=trainer["eval_integrator"], compile=trainer["compile"],
-                                       convergence=trainer["eval_check"])
+            result = evaluate_scenario(eval_scenario, exp.plant, controllers, timing=eval_timing(config),
+                                       compile=trainer["compile"], convergence=config["timing"]["eval"]["check"])
             table = format_table(result) + "\n\n" + verdict(result)
             print(table)
             (run_dir / "eval.md").write_text(table + "\n")

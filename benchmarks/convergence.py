@@ -41,7 +41,7 @@ from fnn_torch.run.rundir import RUN_SECTIONS, config_diff, load_controllers, re
 from fnn_torch.sim.rollout import spectral_radii
 
 THREADS = 1
-CONTROL_DT = float(harness.conf("trainer/default", "control_dt"))  # s, the ZOH period (2 ms)
+CONTROL_DT = float(harness.conf("timing/default", "train.control_dt"))  # s, the ZOH period (2 ms)
 # s: h, h/2, h/4 (each divides the control period); the Euler schemes, cheap, also h/8; --quick: h, h/2
 STEPS = {"semi_implicit": (2e-3, 1e-3, 5e-4, 2.5e-4), "euler": (2e-3, 1e-3, 5e-4, 2.5e-4), "rk4": (2e-3, 1e-3, 5e-4)}
 QUICK_STEPS = (2e-3, 1e-3)
@@ -109,15 +109,15 @@ def compose(overrides=()) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
 
 
-def group_info(exp, trainer: dict, source: str) -> dict:
+def group_info(exp, timing: dict, source: str) -> dict:
     plant = exp.plant
     flip = (derivative_flip_limit(exp.nominal, plant.mode, exp.control_dt, servo=getattr(plant, "servo", None))
             if plant.mode in ("servo", "torque") else None)
     return {"source": source, "robot": exp.robot.name, "dof": exp.dof, "plant_mode": plant.mode,
             "control_dt": exp.control_dt, "flip_limit": flip,
             "flip_limit_unit": "s" if plant.mode == "servo" else "1/s",
-            "defaults": {"train": {"integrator": trainer["integrator"], "dt": trainer["dt"]},
-                         "eval": {"integrator": trainer["eval_integrator"], "dt": trainer["eval_dt"]}}}
+            "defaults": {use: {"integrator": timing[use]["integrator"], "dt": timing[use]["dt"]}
+                         for use in ("train", "eval")}}
 
 
 def conf_controllers(config: dict, exp) -> dict:
@@ -130,7 +130,7 @@ def conf_controllers(config: dict, exp) -> dict:
                                     f"PID(kp={PID_GAINS['kp']:g}, ki={PID_GAINS['ki']:g}, kd={kd:g} s), position ff")
     for name in ("ctc", "mrgs"):
         section = config["baselines"][name]
-        out[name] = (CONTROLLERS[name].build(section, exp.nominal, exp.plant, exp.control_dt, None)[0],
+        out[name] = (CONTROLLERS[name].build(section, exp.nominal, exp.plant, exp.timing, None)[0],
                      f"registry {name} " + ", ".join(f"{k}={v}" for k, v in section.items() if k != "name"))
     return out
 
@@ -142,11 +142,12 @@ def run_controllers(run_dir: Path, conf_config: dict) -> tuple[dict, dict, dict,
     exp = run_experiment(train_cfg, "float64", "cpu")
     loaded, out, notes = load_controllers(ckpt_dir, exp, require_main=False), {}, []
     for name, ctrl in loaded.items():
+        period = lambda c: c["timing"]["train"]["control_dt"]  # noqa: E731
         if name in ("ctc", "mrgs") and not config_diff(
                 {k: conf_config[k] for k in ("robot", "plant")} | {"b": conf_config["baselines"][name],
-                                                                   "control_dt": conf_config["trainer"]["control_dt"]},
+                                                                   "control_dt": period(conf_config)},
                 {k: train_cfg[k] for k in ("robot", "plant")} | {"b": train_cfg["baselines"][name],
-                                                                 "control_dt": train_cfg["trainer"]["control_dt"]}):
+                                                                 "control_dt": period(train_cfg)}):
             notes.append(f"the run's {name} is conf/'s (same robot, plant, gains): measured once, as {name}")
             continue
         out[f"run/{name}"] = (ctrl, f"{type(ctrl).__name__} from {run_dir}")
@@ -254,17 +255,17 @@ def measure(args, save):
 
     config = validate(compose())
     exp = build_experiment(config)
-    groups = {"conf": (exp, config["trainer"], conf_controllers(config, exp))}
+    groups = {"conf": (exp, config["timing"], conf_controllers(config, exp))}
     out = {"meta": {"quick": quick, "env": harness.machine_info(), "notes": [],
                     "method": {"threads": THREADS, "dtype": "float64", "control_dt": CONTROL_DT, "steps": steps,
                                "schemes": list(schemes), "scenarios": list(names), "reference": list(reference),
                                "tolerance": TOLERANCE, "floors": FLOORS, "spectral_stretch_s": STRETCH,
                                "spectral_every": args.every, "horizon_cap_s": horizon_cap, "compile": False}},
-           "groups": {"conf": group_info(exp, config["trainer"], "conf/ (train.yaml defaults)")}, "scenarios": {}}
+           "groups": {"conf": group_info(exp, config["timing"], "conf/ (train.yaml defaults)")}, "scenarios": {}}
     if args.run_dir:
         rexp, rcfg, rctrls, notes = run_controllers(Path(args.run_dir), config)
-        groups["run"] = (rexp, rcfg["trainer"], rctrls)
-        out["groups"]["run"] = group_info(rexp, rcfg["trainer"], str(args.run_dir))
+        groups["run"] = (rexp, rcfg["timing"], rctrls)
+        out["groups"]["run"] = group_info(rexp, rcfg["timing"], str(args.run_dir))
         out["meta"]["notes"] += notes
     wanted = set(args.controllers.split(",")) if args.controllers else None
 
@@ -274,7 +275,7 @@ def measure(args, save):
                                               "coupling": scenario.coupling, "headline": headline(scenario),
                                               "reference": {"integrator": reference[0], "dt": reference[1]},
                                               "controllers": {}}
-        for group, (gexp, trainer, ctrls) in groups.items():
+        for group, (gexp, _timing, ctrls) in groups.items():
             if not scenario_applies(scenario.robot, gexp.robot.name):
                 out["meta"]["notes"].append(f"{sc_name} is defined for {scenario.robot}, not the {group} group's "
                                             f"{gexp.robot.name}: skipped")

@@ -30,7 +30,7 @@ from fnn_torch.control.fuzzy import FNGS
 from fnn_torch.control.proposed import FNNController
 from fnn_torch.run.export import export_controller, load_exported
 
-CONTROL_DT = harness.conf("trainer/default")["control_dt"]  # s
+CONTROL_DT = harness.conf("timing/default", "train.control_dt")  # s
 FNGS_CONF = harness.conf("controller/fnn")["fngs"]
 TARGETS_US = {"servo two_link fnn": 20.0, "torque puma560 fnn (decoupled)": 50.0}
 SAMPLES = 1000  # distinct inputs, cycled

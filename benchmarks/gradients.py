@@ -301,6 +301,8 @@ def measure(args, save):
         source = "conf/train.yaml (hydra compose, no overrides)"
     exp = experiment(config)
     options = {**stages.rollout_options(exp, False), "truncate_every": None}
+    timing = options.pop("timing")  # simulate's keyword form of it: plain numbers in the JSON
+    options.update(dt=timing.dt, control_dt=timing.control_dt, integrator=timing.integrator)
     loss_kw = {"loss": config["trainer"]["loss"], "effort_weight": config["trainer"]["effort_weight"]}
     steps = round(config["task"]["horizon"] / exp.control_dt)
     out = {"meta": {"benchmark": "gradients", "quick": quick, "doc": __doc__,

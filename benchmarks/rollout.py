@@ -44,7 +44,7 @@ from fnn_torch.sim import rollout
 SCENARIO, PLANT, TRAINER = (harness.conf(n) for n in ("scenario/case1_sine", "plant/torque", "trainer/default"))
 ROBOT, HORIZON = SCENARIO["robot"], float(SCENARIO["horizon"])  # two_link, 10 s
 AMPLITUDE, OMEGA = SCENARIO["reference"]["amplitude"], SCENARIO["reference"]["omega"]  # rad, rad/s
-DT, TC = TRAINER["eval_dt"], TRAINER["control_dt"]  # s: integration step, control period
+DT, TC = harness.conf("timing/default", "eval.dt"), harness.conf("timing/default", "train.control_dt")  # s
 SUBSTEPS, THREADS = round(TC / DT), 1
 MEMORY_BUDGET = TRAINER["memory_budget_gb"] * 2**30  # bytes
 KP, KI = (100.0, 100.0), (10.0, 10.0)

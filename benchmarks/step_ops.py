@@ -23,8 +23,8 @@ from fnn_torch.run.config import build_plant
 from fnn_torch.sim.rollout import simulate
 
 STEPS = 40
-TRAINER = harness.conf("trainer/default")
-CONTROL_DT, TRAIN_DT, EVAL_DT = TRAINER["control_dt"], TRAINER["dt"], TRAINER["eval_dt"]  # s
+TIMING = harness.conf("timing/default")
+CONTROL_DT, TRAIN_DT, EVAL_DT = TIMING["train"]["control_dt"], TIMING["train"]["dt"], TIMING["eval"]["dt"]  # s
 SINE = harness.conf("scenario/case1_sine", "reference")  # 1 deg, 1 rad/s
 
 
@@ -41,7 +41,7 @@ def cases():
     two, puma = fnn_torch.load_robot("two_link"), fnn_torch.load_robot("puma560")
     torque = lambda robot: build_plant(harness.conf("plant/torque"), robot, {})
     ctc = ComputedTorque(two, kp=[100.0, 100.0], ki=[10.0, 10.0], dt=CONTROL_DT)
-    fnn = lambda **kw: FNNController(FFNN(2, bias=True), FNGS(2, kp=30.0, ki=5.0, kv=3.0), **kw)
+    fnn = lambda **kw: FNNController(FFNN(2, bias=True), FNGS(2, kp=30.0, ki=5.0, kv=3.0, dt=CONTROL_DT), **kw)
     ev, tr = f"{EVAL_DT * 1e3:g} ms", f"{TRAIN_DT * 1e3:g} ms"
     return [
         (f"two_link, torque, computed torque, semi-implicit {ev}", torque(two), ctc, EVAL_DT, "semi_implicit"),

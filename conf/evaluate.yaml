@@ -11,10 +11,10 @@ num_threads: 1          # torch intra-op threads (small-batch rollouts run faste
 device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64
 horizon: null           # s, overrides every scenario's horizon (null: the scenario's own)
-dt: null                # s, integration step (null: the run's trainer.eval_dt)
-integrator: null        # semi_implicit, rk4 or euler (null: the run's trainer.eval_integrator)
+dt: null                # s, integration step (null: the run's timing.eval.dt)
+integrator: null        # semi_implicit, rk4 or euler (null: the run's timing.eval.integrator)
 compile: null           # torch.compile the closed loop: true, false, auto (null: the run's trainer.compile)
-check_convergence: null # rerun every controller at 2 dt (or dt/2) and flag a headline metric that moves > 1 % (null: the run's trainer.eval_check)
+check_convergence: null # rerun every controller at 2 dt (or dt/2) and flag a headline metric that moves > 1 % (null: the run's timing.eval.check)
 overwrite: false        # true: write into an output dir that already holds an evaluation (it is replaced)
 optimal:                # the optimal row (best open-loop input on the exact plant, fnn_torch.eval.optimal); null: none
   max_iterations: 30    # Gauss-Newton iterations at most

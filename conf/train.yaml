@@ -4,6 +4,7 @@ defaults:
   - plant: paper_table2
   - controller: fnn
   - task: default
+  - timing: default           # integration step, control period, integrator (training, evaluation)
   - trainer: default
   - scenario: case1_sine
   - controller@baselines.pid: pid      # the PID baseline (tuned), the fuzzy gain-scheduled PID (tuned), CTC, MRGS

@@ -32,10 +32,12 @@ TIMEOUT = 300  # s per subprocess
 
 # (overrides, text the message must contain: the culprit, and for ranges what is allowed)
 CONFIG_CASES = [
-    (["trainer.dt=0"], "trainer.dt is 0.0; allowed: a finite number > 0"),
-    (["trainer.dt=-0.001"], "trainer.dt"),
-    (["trainer.control_dt=0.003"], "trainer.control_dt is 0.003; give a whole multiple of trainer.dt"),
-    (["trainer.eval_dt=0.0015"], "trainer.eval_dt = 0.0015"),
+    (["timing.train.dt=0"], "timing.train.dt is 0.0; allowed: a finite number > 0"),
+    (["timing.train.dt=-0.001"], "timing.train.dt"),
+    (["timing.train.control_dt=0.003"], "timing.train.control_dt is 0.003; give a whole multiple of timing.train.dt"),
+    (["timing.eval.dt=0.0015"], "timing.eval.dt = 0.0015"),
+    (["timing.eval.control_dt=0.004"], "timing.eval.control_dt is 0.004; allowed: timing.train.control_dt = 0.002"),
+    (["+trainer.dt=0.001"], "config key trainer.dt is now timing.train.dt"),  # the spelling of 0.1
     (["trainer.fngs.lr=inf"], "trainer.fngs.lr is inf"),
     (["trainer.fngs.lr=nan"], "trainer.fngs.lr is nan"),
     (["trainer.pid.lr=0"], "trainer.pid.lr"),
@@ -58,8 +60,9 @@ CONFIG_CASES = [
     (["trainer.val_horizon=0"], "trainer.val_horizon"),
     (["trainer.eval_horizon=-1"], "trainer.eval_horizon"),
     (["trainer.memory_budget_gb=0"], "trainer.memory_budget_gb"),
-    (["trainer.integrator=rk5"], "trainer.integrator is 'rk5'; allowed: one of euler, semi_implicit, rk4"),
-    (["trainer.eval_integrator=heun"], "trainer.eval_integrator"),
+    (["timing.train.integrator=rk5"], "timing.train.integrator is 'rk5'; allowed: one of euler, semi_implicit, rk4"),
+    (["timing.eval.integrator=heun"], "timing.eval.integrator"),
+    (["timing.eval.check=maybe"], "timing.eval.check"),
     (["trainer.compile=yes"], "trainer.compile is 'yes'; allowed: one of true, false, auto"),
     (["task.randomization.payload=[0.5,0.1]"], "task.randomization.payload is [0.5, 0.1]; allowed: [low, high]"),
     (["task.randomization.friction_scale=[-1.0,1.0]"], "task.randomization.friction_scale"),

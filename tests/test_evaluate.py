@@ -232,7 +232,7 @@ def check_png(path: Path) -> None:
 def test_case1_writes_every_output(evaluations):
     out = succeeded(evaluations, "case1")
     result = load_json(out / "metrics.json")
-    # the optimal row by default, and the convergence check (trainer.eval_check: true)
+    # the optimal row by default, and the convergence check (timing.eval.check: true)
     assert set(result) == {"scenario", "robot", "controllers", "status", "optimal", "convergence"}
     check = result["convergence"]
     assert set(check) == {"dt", "check_dt", "tolerance", "controllers"} and check["tolerance"] == 0.01

@@ -399,7 +399,7 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
     controller = fnn("two_link", "servo", seed=5)
     s = config["controller"]
     controller.feedforward = perturbed(FFNN(2, hidden=s["ffnn"]["hidden"], bias=s["ffnn"]["bias"], seed=5), 5)
-    fb = FNGS(2, dt=config["trainer"]["control_dt"], integral_limit=s["fngs"]["integral_limit"])
+    fb = FNGS(2, dt=config["timing"]["train"]["control_dt"], integral_limit=s["fngs"]["integral_limit"])
     controller.feedback = perturbed(fb, 6)
     save_modules(run, config, two, ffnn=controller.feedforward, fngs=controller.feedback)
     out = export_run(run, "numpy", out_dir=tmp_path / "out")

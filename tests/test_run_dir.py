@@ -192,7 +192,7 @@ def test_zero_fngs_epochs_writes_the_untrained_fngs(tmp_path):
     from fnn_torch.run.config import build_experiment, validate
 
     exp = build_experiment(validate(data["config"]))
-    _, untrained = CONTROLLERS["fnn"].build(data["config"]["controller"], exp.nominal, exp.plant, exp.control_dt, None)
+    _, untrained = CONTROLLERS["fnn"].build(data["config"]["controller"], exp.nominal, exp.plant, exp.timing, None)
     assert all(torch.equal(untrained.state_dict()[k], v) for k, v in data["state_dict"].items())
     assert "| fnn |" in (run_dir / "eval.md").read_text()
 

@@ -117,7 +117,7 @@ def test_ffnn_alone_outputs_the_feedforward_exactly():
     meas = tuple(torch.randn(5, exp.dof, generator=g, dtype=torch.float64) for _ in range(2))
     u, state, info = ctrl(ctrl.init_state((5,)), ref, meas)
     assert torch.equal(u, ffnn(*ref)) and state == {}
-    table = compared_controllers(exp.config, exp.nominal, exp.plant, exp.control_dt, None, ffnn, None)
+    table = compared_controllers(exp.config, exp.nominal, exp.plant, exp.timing, None, ffnn, None)
     assert "ffnn" in table and "ffnn_pid" not in table  # the ablation needs a tuned PID
 
 

@@ -10,9 +10,6 @@ pid:
   lr: 0.05              # same optimizer settings
 clip: 1.0               # gradient-norm clip
 effort_weight: 0.0      # weight of mean u_fb^2 in the loss
-dt: 0.002               # s, integration step of training rollouts (RK4 at 2 ms is converged: README "Converged numerics")
-control_dt: 0.002       # s, control period (ZOH)
-integrator: rk4         # training integrator: rk4, semi_implicit or euler (semi-implicit at 2 ms flips on the servo's fast mode)
 truncate_every: null    # control steps between detaches (truncated BPTT), null = full BPTT over the whole horizon
 checkpoint_every: null  # control steps per gradient-checkpointing segment, null = chosen from memory_budget_gb
 memory_budget_gb: 2.0   # GiB, bound on a stage-2 backward: picks checkpoint_every when it is null (null = no bound)
@@ -23,9 +20,6 @@ histograms_every: 10    # epochs between TensorBoard histograms
 figures_every: 25       # epochs between TensorBoard figures
 val_horizon: 1.0        # s, horizon of the scenario-reference curves (scenario/*: for watching, never selection)
 eval_horizon: 10.0      # s, horizon of the final evaluation table
-eval_dt: 0.001          # s, integration step of the final evaluation
-eval_integrator: rk4    # integrator of the final evaluation (semi-implicit at 1 ms flips for derivative gains above ~0.25 s)
-eval_check: true        # rerun the evaluation at 2 x eval_dt and flag a headline metric that moves by more than 1 %
 loss: relative          # absolute: eq. 28 as printed; relative: each reference's error over its own size
 lr_schedule: cosine     # constant or cosine (from lr down to lr_final x lr at the last epoch)
 lr_final: 0.1           # fraction of the learning rate at the last epoch (cosine)

@@ -14,8 +14,9 @@ trainer:
   figures_every: 2        # epochs between figures
   val_horizon: 0.1        # s, horizon of the scenario curves
   eval_horizon: 0.2       # s, final evaluation horizon
-  eval_dt: 0.002          # s
   progress: false         # tqdm progress bars
+timing:
+  eval: {dt: 0.002}       # s, evaluation integration step (the control period: one step per interval)
 task:
   horizon: 0.1           # s, stage 2 rollout length
   batch: 2               # references per epoch

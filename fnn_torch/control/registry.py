@@ -6,13 +6,14 @@ optimizer settings (``trainer.<trains>``), and the checkpoint file and serializa
 that part. Adding a controller is one entry in :data:`CONTROLLERS`.
 
 Torque-mode PID gains are given per unit inertia and scaled by the nominal M̂_ii(0), unless the
-PID's output is itself multiplied by M̂(q) (decoupling, eq. 2).
+PID's output is itself multiplied by M̂(q) (decoupling, eq. 2). A build function takes the loop's
+:class:`~fnn_torch.sim.timing.Timing` (the config's ``timing.train``): the controllers that integrate or
+bound a gain by the sampled loop get its ``control_dt`` here, and from nowhere else.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
@@ -23,6 +24,7 @@ from ..model import dynamics
 from ..model.robot import RobotModel
 from ..schema import ConfigError, at_least, boolean, non_negative, one_of, positive, rule
 from ..sim.plant import Plant
+from ..sim.timing import Timing
 from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID, derivative_flip_limit
 from .ffnn import FFNN, FFNN_ACTIVATIONS, FFNN_TARGETS
 from .fuzzy import FNGS, INTEGRAL_FORMS, MEMBERSHIP_FUNCTIONS
@@ -30,7 +32,7 @@ from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
 from .proposed import FNNController, NoFeedback
 
 __all__ = ["ControllerSpec", "CONTROLLERS", "controller_spec", "build_ffnn", "build_pid", "pid_feedback",
-           "compared_controllers", "Part", "PARTS", "Tuning", "TUNED_BASELINES", "EXPORTABLE", "role"]
+           "compared_controllers"]
 
 
 # -- config sections --------------------------------------------------------------------------------
@@ -216,9 +218,9 @@ def derivative_bound(value, nominal: RobotModel, mode: str, control_dt: float, s
     return DERIVATIVE_MARGIN * limit
 
 
-def _fnn(section, nominal, plant, control_dt, ffnn):
+def _fnn(section, nominal, plant, timing: Timing, ffnn):
     s, g = section["fngs"], section["fngs"]["gains"][plant.mode]
-    kv_max = derivative_bound(s["kv_max"], nominal, plant.mode, control_dt, plant.servo)
+    kv_max = derivative_bound(s["kv_max"], nominal, plant.mode, timing.control_dt, plant.servo)
     kv = g["kv"]
     if kv_max is not None and s["kv_max"] == "auto":
         kv = min(kv, START_FRACTION * kv_max)
@@ -227,34 +229,35 @@ def _fnn(section, nominal, plant, control_dt, ffnn):
                           f"fngs.kv_max = {kv_max:.4g}")
     fngs = FNGS(nominal.dof, error_scale=s["error_scale"], rate_scale=s["rate_scale"], kp=g["kp"], ki=g["ki"],
                 kv=kv, centers=s["centers"], width=s["width"], membership=s["membership"],
-                use_table1=s["use_table1"], dt=control_dt, integral_limit=s["integral_limit"],
+                use_table1=s["use_table1"], dt=timing.control_dt, integral_limit=s["integral_limit"],
                 integral=s["integral"], kv_max=kv_max, min_width=s["min_width"])
     return _proposed(ffnn, fngs, nominal, plant, section["decoupling"], section["nominal_bias"]), fngs
 
 
-def _ffnn_pid(section, nominal, plant, control_dt, ffnn):
-    pid = build_pid(section, nominal, plant.mode, control_dt, feedback_only=section["decoupling"], servo=plant.servo)
+def _ffnn_pid(section, nominal, plant, timing: Timing, ffnn):
+    pid = build_pid(section, nominal, plant.mode, timing.control_dt, feedback_only=section["decoupling"],
+                    servo=plant.servo)
     return _proposed(ffnn, pid, nominal, plant, section["decoupling"]), pid
 
 
-def _pid(section, nominal, plant, control_dt, ffnn):
-    pid = build_pid(section, nominal, plant.mode, control_dt, servo=plant.servo)
+def _pid(section, nominal, plant, timing: Timing, ffnn):
+    pid = build_pid(section, nominal, plant.mode, timing.control_dt, servo=plant.servo)
     return pid, pid
 
 
-def _fgs_pid(section, nominal, plant, control_dt, ffnn):
+def _fgs_pid(section, nominal, plant, timing: Timing, ffnn):
     for mode, g in section["gains"].items():
         if g["kp_max"] < g["kp_min"] or g["kd_max"] < g["kd_min"]:
             raise ConfigError(f"config section {section['name']}.gains.{mode}: kp_max must be >= kp_min and kd_max "
                               f">= kd_min, got {g}")
-    kd_max = derivative_bound(section["kd_max"], nominal, plant.mode, control_dt, plant.servo, per_inertia=True)
-    ctrl = build_fgs_pid(section, nominal, plant.mode, control_dt, kd_max=kd_max,
+    kd_max = derivative_bound(section["kd_max"], nominal, plant.mode, timing.control_dt, plant.servo, per_inertia=True)
+    ctrl = build_fgs_pid(section, nominal, plant.mode, timing.control_dt, kd_max=kd_max,
                          start_fraction=START_FRACTION if section["kd_max"] == "auto" else None)
     return ctrl, ctrl
 
 
-def _ffnn_only(section, nominal, plant, control_dt, ffnn):
-    return FNNController(ffnn, NoFeedback(nominal.dof, control_dt), mode=plant.mode), None
+def _ffnn_only(section, nominal, plant, timing: Timing, ffnn):
+    return FNNController(ffnn, NoFeedback(nominal.dof, timing.control_dt), mode=plant.mode), None
 
 
 def _through_servo(ctrl, nominal: RobotModel, plant: Plant):
@@ -262,123 +265,47 @@ def _through_servo(ctrl, nominal: RobotModel, plant: Plant):
     return TorqueToServo(ctrl, plant.servo, nominal.actuators.motor_constant) if plant.mode == "servo" else ctrl
 
 
-def _ctc(section, nominal, plant, control_dt, ffnn):
-    ctrl = ComputedTorque(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=control_dt)
+def _ctc(section, nominal, plant, timing: Timing, ffnn):
+    ctrl = ComputedTorque(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=timing.control_dt)
     return _through_servo(ctrl, nominal, plant), None
 
 
-def _mrgs(section, nominal, plant, control_dt, ffnn):
-    ctrl = ModelReferencedGS(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=control_dt,
+def _mrgs(section, nominal, plant, timing: Timing, ffnn):
+    ctrl = ModelReferencedGS(nominal, kp=section["kp"], ki=section["ki"], kv=section["kv"], dt=timing.control_dt,
                              gravity_compensation=section["gravity_compensation"])
     return _through_servo(ctrl, nominal, plant), None
 
 
-# -- what a checkpoint holds -------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Part:
-    """A learnable module that checkpoints hold, by its serialization kind (``{kind, model_args, state_dict}``).
-
-    ``args``: what its ``model_args()`` may hold, key -> accepted types ("integer", "number", "bool", "string",
-    "None"; a number is an int or a float, never a bool); ``required``: the keys a file must have;
-    ``rebuild``: ``(model_args, state_dict) -> module`` when the constructor needs more than the arguments
-    (one-line ``ValueError`` otherwise); None: ``cls(**model_args)``.
-    """
-
-    cls: type
-    args: dict
-    required: tuple = ("dof",)
-    rebuild: Optional[Callable] = None
-
-
-def _rebuild_pid(args: dict, state: dict) -> TunablePID:
-    """A TunablePID from its model_args: its dof and gain shape from the state dict (which then sets the gains)."""
-    gains, dof = state.get("gain_weight"), args["dof"]
-    if gains is None or tuple(gains.shape) != (3, dof):
-        got = None if gains is None else tuple(gains.shape)
-        raise ValueError(f"pid state_dict entry 'gain_weight' must have shape (3, {dof}), got {got}")
-    try:
-        return TunablePID(torch.ones(dof), dof=dof, dt=args["dt"], feedforward=args["feedforward"],
-                          integral_limit=args.get("integral_limit", math.inf), output_limit=args.get("output_limit"),
-                          kd_max=args.get("kd_max"))
-    except (TypeError, ValueError, RuntimeError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ValueError(f"pid model_args {args} are invalid: {first}") from exc
-
-
-_LIMITS = {"integral_limit": ("number",), "output_limit": ("number", "None")}
-PARTS: dict[str, Part] = {
-    "ffnn": Part(FFNN, {"dof": ("integer",), "hidden": ("integer",), "activation": ("string",),
-                        "all_joints": ("bool",), "bias": ("bool",)}),
-    "fngs": Part(FNGS, {"dof": ("integer",), "membership": ("string",), "use_table1": ("bool",), "dt": ("number",),
-                        **_LIMITS, "min_width": ("number",), "integral": ("string",), "kv_max": ("number", "None")}),
-    "pid": Part(TunablePID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
-                             "kd_max": ("number", "None")}, required=("dof", "dt", "feedforward"),
-                rebuild=_rebuild_pid),
-    "fgs_pid": Part(FuzzyGainPID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
-                                   "defuzzification": ("string",), "kd_max": ("number", "None")},
-                    required=("dof", "dt", "feedforward")),
-}
-
-
 # -- the registry -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Tuning:
-    """A baseline that train.py tunes (unless it is the run's main controller) with the main controller's
-    optimizer and loss, after it, on its own draw of references and plants: the master seed + ``seed_offset``."""
-
-    seed_offset: int
-
-
-@dataclass(frozen=True)
 class ControllerSpec:
-    """How one controller is configured, built, trained, saved, tuned, exported and named in the claims."""
+    """How one controller is configured, built, trained and saved."""
 
     schema: type  # its config section
-    build: Callable  # (section, nominal, plant, control_dt, ffnn) -> (controller, trained part or None)
+    build: Callable  # (section, nominal, plant, timing, ffnn) -> (controller, trained part or None)
     uses_ffnn: bool = False  # needs the stage-1 FF-NN
     trains: str | None = None  # trainer.<trains> holds its stage-2 epochs and lr; None: nothing to train
-    checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part (and names its stage)
-    kind: str | None = None  # serialization kind of that part (a key of PARTS)
-    tuned: Tuning | None = None  # a tuned baseline: every run tunes it (stage <checkpoint>), config baselines.<name>
-    export: str | None = None  # exportable (export.py); else why not, in words
-    role: str | None = None  # what the paper's claims call it (fnn_torch.eval.claims)
+    checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part
+    kind: str | None = None  # serialization kind of that part (fnn_torch.run.serialization.CONTROLLER_KINDS)
 
     @property
     def is_pid_baseline(self) -> bool:
-        """It is itself a tuned baseline (its trained part is that baseline): the run tunes no separate copy."""
-        return self.tuned is not None
-
-    @property
-    def exportable(self) -> bool:
-        return self.export is None
+        """Its trained part is the tuned PID baseline itself (pid.pt): no separate baseline to tune."""
+        return self.checkpoint == "pid"
 
 
-_FIXED_LAW = "a fixed law on the nominal model, is not exported yet"
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs",
-                          role="proposed"),
+    "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs"),
     "ffnn_pid": ControllerSpec(FFNNPIDSection, _ffnn_pid, uses_ffnn=True, trains="pid", checkpoint="ffnn_pid",
-                               kind="pid", role="FF-NN + PID"),
-    "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid", tuned=Tuning(50_000),
-                          role="tuned PID"),
-    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid",
-                              tuned=Tuning(70_000), role="fuzzy PID"),
-    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True, role="FF-NN"),
-    "ctc": ControllerSpec(CTCSection, _ctc, export=_FIXED_LAW, role="CTC"),
-    "mrgs": ControllerSpec(MRGSSection, _mrgs, export=_FIXED_LAW, role="MRGS"),
+                               kind="pid"),
+    "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid"),
+    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid"),
+    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True),
+    "ctc": ControllerSpec(CTCSection, _ctc),
+    "mrgs": ControllerSpec(MRGSSection, _mrgs),
 }
 BASELINES = ("pid", "fgs_pid", "ctc", "mrgs")  # config keys baselines.<name>: the comparison every run reports
-TUNED_BASELINES = tuple(name for name, spec in CONTROLLERS.items() if spec.tuned)  # in the order they are tuned
-EXPORTABLE = tuple(name for name, spec in CONTROLLERS.items() if spec.exportable)
-
-
-def role(name: str) -> str:
-    """The registry name of the controller with claims role ``name`` ("proposed", "tuned PID", "MRGS", ...)."""
-    found = [key for key, spec in CONTROLLERS.items() if spec.role == name]
-    if len(found) != 1:
-        raise KeyError(f"no single controller has role {name!r}; roles: "
-                       f"{', '.join(s.role for s in CONTROLLERS.values() if s.role)}")
-    return found[0]
+TUNED_BASELINES = ("pid", "fgs_pid")  # tuned in train.py with the optimizer, loss and budget of the FN-GS (trainer.pid)
 
 
 def controller_spec(name: str) -> ControllerSpec:
@@ -387,13 +314,14 @@ def controller_spec(name: str) -> ControllerSpec:
     return CONTROLLERS[name]
 
 
-def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, control_dt: float, main: nn.Module | None,
+def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, timing: Timing, main: nn.Module | None,
                          ffnn: FFNN | None, pid: TunablePID | None, fgs_pid: FuzzyGainPID | None = None) -> dict:
     """Every controller of a comparison table: the main one, the tuned PID and fuzzy gain-scheduled PID, CTC,
     MRGS, FF-NN + PID and the FF-NN alone.
 
     ``main`` is the run's controller (None when its checkpoint is absent), ``pid`` and ``fgs_pid`` the tuned
-    baselines (None if not trained). Shared by the end-of-training table and ``evaluate.py``.
+    baselines (None if not trained); ``timing`` the training loop's (its control period builds CTC, MRGS, the
+    FF-NN alone). Shared by the end-of-training table and ``evaluate.py``.
     """
     name = config["controller"]["name"]
     out = {} if main is None else {name: main}
@@ -402,10 +330,10 @@ def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, contro
             out.setdefault(baseline, tuned)
     for baseline in ("ctc", "mrgs"):
         if baseline not in out:
-            out[baseline] = CONTROLLERS[baseline].build(config["baselines"][baseline], nominal, plant, control_dt,
+            out[baseline] = CONTROLLERS[baseline].build(config["baselines"][baseline], nominal, plant, timing,
                                                         None)[0]
     if ffnn is not None and pid is not None and "ffnn_pid" not in out:  # the ablation: FF-NN + the tuned PID
         out["ffnn_pid"] = _proposed(ffnn, pid_feedback(pid), nominal, plant, decoupling=False)
     if ffnn is not None and "ffnn" not in out:  # the FF-NN alone (Fig. 10)
-        out["ffnn"] = _ffnn_only(None, nominal, plant, control_dt, ffnn)[0]
+        out["ffnn"] = _ffnn_only(None, nominal, plant, timing, ffnn)[0]
     return out

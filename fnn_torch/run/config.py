@@ -49,10 +49,11 @@ from ..sim.integrators import INTEGRATORS
 from ..sim.plant import Plant, PlantRandomization, make_plant
 from ..sim.reference import REFERENCES, Reference, make_reference, reference_parameters, time_grid
 from ..sim.rollout import COMPILE_MODES
+from ..sim.timing import Timing
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
            "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints", "trial",
-           "check_top_level"]
+           "check_top_level", "upgrade_config", "MOVED_KEYS", "loop_timing", "eval_timing"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -173,9 +174,6 @@ class TrainerSection:
     pid: ClosedLoopFit
     clip: float = non_negative()
     effort_weight: float = non_negative()
-    dt: float = positive()
-    control_dt: float = positive()
-    integrator: str = one_of(INTEGRATORS)
     truncate_every: Optional[int] = at_least(1, optional=True)
     checkpoint_every: Optional[int] = at_least(1, optional=True)
     save_every: int = at_least(1)
@@ -184,8 +182,6 @@ class TrainerSection:
     figures_every: int = at_least(1)
     val_horizon: float = positive()
     eval_horizon: float = positive()
-    eval_dt: float = positive()
-    eval_integrator: str = one_of(INTEGRATORS)
     stop_after: Optional[int] = at_least(1, optional=True)
     progress: bool = boolean()
     compile: Union[bool, str] = one_of(COMPILE_MODES)
@@ -194,7 +190,24 @@ class TrainerSection:
     lr_schedule: str = one_of(LR_SCHEDULES)
     lr_final: float = rule(lambda v: 0 < v <= 1, "a fraction in (0, 1] of the learning rate")
     select: str = one_of(SELECTIONS)
-    eval_check: bool = boolean(default=False)  # added later: runs saved without it had no check
+
+
+@dataclass
+class LoopTiming:  # conf/timing/default.yaml: one sampled loop (fnn_torch.sim.timing.Timing)
+    dt: float = positive()  # s, integration step
+    control_dt: float = positive()  # s, control period (ZOH)
+    integrator: str = one_of(INTEGRATORS)
+
+
+@dataclass
+class EvalTiming(LoopTiming):
+    check: bool = boolean()  # rerun at the check step (evaluation.convergence_step) and flag a metric that moves
+
+
+@dataclass
+class TimingSection:
+    train: LoopTiming  # the training rollouts (stage 2, the tuned baselines, validation)
+    eval: EvalTiming  # the evaluation table (train.py's last stage, evaluate.py)
 
 
 @dataclass
@@ -218,7 +231,7 @@ class ScenarioSection:
 
 
 SECTIONS = {"robot": RobotSection, "plant": PlantSection, "baselines": BaselinesSection, "task": TaskSection,
-            "trainer": TrainerSection, "scenario": ScenarioSection, "logs": LogSettings}
+            "trainer": TrainerSection, "timing": TimingSection, "scenario": ScenarioSection, "logs": LogSettings}
 TOP_LEVEL = {
     "seed": seed_range(), "num_threads": at_least(1, optional=True),
     "device": rule(lambda v: isinstance(v, str) and v.split(":")[0] in ("cpu", "cuda", "mps"), "cpu, cuda or cuda:N"),
@@ -234,13 +247,53 @@ def _multiple(fine: float, coarse: float) -> bool:
     return ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6
 
 
+# Where the timing keys of 0.1 (under trainer) live now: conf/timing/default.yaml.
+MOVED_KEYS = {"trainer.dt": "timing.train.dt", "trainer.control_dt": "timing.train.control_dt",
+              "trainer.integrator": "timing.train.integrator", "trainer.eval_dt": "timing.eval.dt",
+              "trainer.eval_integrator": "timing.eval.integrator", "trainer.eval_check": "timing.eval.check"}
+
+
+def upgrade_config(cfg: dict) -> dict:
+    """A config saved by 0.1 (a run dir's ``.hydra/config.yaml``, a checkpoint's config) in today's layout.
+
+    Its ``trainer.{dt, control_dt, integrator, eval_dt, eval_integrator, eval_check}`` become the
+    ``timing`` section (:data:`MOVED_KEYS`; the evaluation's control period is the training one, and a run
+    saved before ``eval_check`` existed had no check). Today's configs pass unchanged; one with both
+    spellings is refused in one line.
+    """
+    trainer = cfg.get("trainer")
+    old = [k for k in MOVED_KEYS if isinstance(trainer, dict) and k.split(".", 1)[1] in trainer]
+    if not old:
+        return cfg
+    if "timing" in cfg:
+        raise ConfigError(f"config key {old[0]} is now {MOVED_KEYS[old[0]]} (conf/timing/default.yaml); "
+                          f"give {MOVED_KEYS[old[0]]} instead")
+    trainer = dict(trainer)
+    t = {k.split(".", 1)[1]: trainer.pop(k.split(".", 1)[1]) for k in old}
+    train = {"dt": t.get("dt"), "control_dt": t.get("control_dt"), "integrator": t.get("integrator")}
+    evaluation = {"dt": t.get("eval_dt"), "control_dt": t.get("control_dt"), "integrator": t.get("eval_integrator"),
+                  "check": t.get("eval_check", False)}
+    return {**cfg, "trainer": trainer, "timing": {"train": train, "eval": evaluation}}
+
+
+def _check_timing(t: dict) -> None:
+    """The relations between the timing keys: each period a whole multiple of its step, one control period."""
+    for use in ("train", "eval"):
+        if not _multiple(t[use]["dt"], t[use]["control_dt"]):
+            raise ConfigError(f"config key timing.{use}.control_dt is {t[use]['control_dt']}; give a whole multiple "
+                              f"of timing.{use}.dt = {t[use]['dt']}")
+    if t["eval"]["control_dt"] != t["train"]["control_dt"]:
+        raise ConfigError(f"config key timing.eval.control_dt is {t['eval']['control_dt']}; allowed: "
+                          f"timing.train.control_dt = {t['train']['control_dt']} (the controllers run at one period)")
+
+
 def validate(cfg: dict, sections=None) -> dict:
     """The whole training config checked; returns it as plain typed data (ints where ints belong).
 
     With ``sections`` only those are checked (the evaluator reads a run's robot, plant,
-    controller, baselines and trainer).
+    controller, baselines, trainer and timing). A config of 0.1 is read through :func:`upgrade_config`.
     """
-    cfg = dict(cfg)
+    cfg = dict(upgrade_config(cfg))
     if sections is None:
         unknown = sorted(set(cfg) - set(SECTIONS) - set(TOP_LEVEL) - {"controller", "hydra"})
         if unknown:
@@ -261,14 +314,8 @@ def validate(cfg: dict, sections=None) -> dict:
     if "logs" in names and cfg["logs"]["order"] >= cfg["logs"]["window"]:
         raise ConfigError(f"config key logs.order is {cfg['logs']['order']}; allowed: an integer in [2, logs.window) "
                           f"= [2, {cfg['logs']['window']})")
-    if "trainer" in names:
-        t = cfg["trainer"]
-        if not _multiple(t["dt"], t["control_dt"]):
-            raise ConfigError(f"config key trainer.control_dt is {t['control_dt']}; give a whole multiple of "
-                              f"trainer.dt = {t['dt']}")
-        if not _multiple(t["eval_dt"], t["control_dt"]):
-            raise ConfigError(f"config key trainer.control_dt is {t['control_dt']}; give a whole multiple of "
-                              f"trainer.eval_dt = {t['eval_dt']}")
+    if "timing" in names:
+        _check_timing(cfg["timing"])
     return cfg
 
 
@@ -296,7 +343,7 @@ EVALUATE_TOP_LEVEL = {
     "horizon": positive(optional=True), "dt": positive(optional=True),
     "integrator": one_of(INTEGRATORS, optional=True), "compile": one_of(COMPILE_MODES, optional=True),
     "overwrite": boolean(),
-    "check_convergence": rule(lambda v: isinstance(v, bool), "true or false (the run's trainer.eval_check)",
+    "check_convergence": rule(lambda v: isinstance(v, bool), "true or false (the run's timing.eval.check)",
                               optional=True),
     "optimal": rule(_optimal_options, "null or {max_iterations: int >= 1, tolerance: > 0} (the optimal row's options)",
                     optional=True),
@@ -346,7 +393,12 @@ def dtype_of(name: str) -> torch.dtype:
 # -- the experiment -------------------------------------------------------------------------------
 @dataclass
 class Experiment:
-    """What a config describes: the true plant, the controllers' nominal model, the timing."""
+    """What a config describes: the true plant, the controllers' nominal model, the timing.
+
+    ``timing`` is the training loop's (``timing.train``; None for a config without the section, e.g.
+    identify.py's); its ``control_dt`` is the period every controller is built with. The evaluation's is
+    :func:`eval_timing`.
+    """
 
     config: dict
     dtype: torch.dtype
@@ -355,15 +407,32 @@ class Experiment:
     locked: dict[str, float]  # joints welded at a position
     plant: Plant  # the true plant (payload, locked joints)
     nominal: RobotModel  # what the controllers know: the locked arm, no payload
-    control_dt: float  # s
+    timing: Timing | None  # the training loop's timing (timing.train)
 
     @property
     def dof(self) -> int:
         return self.nominal.dof
 
+    @property
+    def control_dt(self) -> float | None:
+        """s, the control period of every controller and reference (``timing.control_dt``)."""
+        return None if self.timing is None else self.timing.control_dt
+
     def build_controller(self, name: str, section: dict, ffnn=None):
-        """(controller, its trained part or None) of registry entry ``name``."""
-        return CONTROLLERS[name].build(section, self.nominal, self.plant, self.control_dt, ffnn)
+        """(controller, its trained part or None) of registry entry ``name``, at the period of ``timing``."""
+        return CONTROLLERS[name].build(section, self.nominal, self.plant, self.timing, ffnn)
+
+
+def loop_timing(section: dict) -> Timing:
+    """The :class:`~fnn_torch.sim.timing.Timing` of a validated ``timing.train`` or ``timing.eval`` section."""
+    return Timing(section["dt"], section["control_dt"], section["integrator"])
+
+
+def eval_timing(config: dict, dt: float | None = None, integrator: str | None = None) -> Timing:
+    """The evaluation's Timing (``timing.eval``), with evaluate.py's ``dt=`` / ``integrator=`` where given."""
+    timing = loop_timing(config["timing"]["eval"])
+    changes = {k: v for k, v in (("dt", dt), ("integrator", integrator)) if v is not None}
+    return trial("config key dt", lambda: timing.replace(**changes)) if changes else timing
 
 
 def locked_joints(section: dict, robot: RobotModel) -> dict[str, float]:
@@ -421,8 +490,9 @@ def build_experiment(config: dict) -> Experiment:
     locked = locked_joints(config["robot"], robot)
     plant = trial("config section plant", lambda: build_plant(config["plant"], robot, locked))
     nominal = robot.lock_joints(locked) if locked else robot
-    control_dt = config["trainer"]["control_dt"] if "trainer" in config else None
-    exp = Experiment(config, dtype, device, robot, locked, plant, nominal, control_dt)
+    timing = loop_timing(config["timing"]["train"]) if "timing" in config else None
+    control_dt = None if timing is None else timing.control_dt
+    exp = Experiment(config, dtype, device, robot, locked, plant, nominal, timing)
     for name in BASELINES:
         trial(f"config section baselines.{name}", lambda: exp.build_controller(name, config["baselines"][name]))
     if "task" in config:

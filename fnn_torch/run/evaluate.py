@@ -23,7 +23,7 @@ from ..eval.task import scenario_applies, scenario_reference
 from ..schema import ConfigError
 from ..sim.rollout import simulate
 from .checkpoint import CheckpointError, load_checkpoint
-from .config import Experiment, build_scenario, validate, validate_scenario
+from .config import Experiment, build_scenario, eval_timing, validate, validate_scenario
 from .rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
 
 __all__ = ["Run", "resolve_runs", "evaluate_run", "evaluate_runs", "CONFIDENCE", "SEED_FREE_KEYS"]
@@ -142,9 +142,8 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict, scenario_dir: Path) -> R
     status = run_status(ckpt_dir, exp)
     controllers = load_controllers(ckpt_dir, exp)
     trainer = train_cfg["trainer"]
-    rollout = {"dt": cfg["dt"] or trainer["eval_dt"], "control_dt": exp.control_dt,
-               "integrator": cfg["integrator"] or trainer["eval_integrator"],
-               "compile": trainer["compile"] if cfg["compile"] is None else cfg["compile"]}
+    timing = eval_timing(train_cfg, cfg["dt"], cfg["integrator"])  # the run's timing.eval; dt=, integrator= win
+    rollout = {"timing": timing, "compile": trainer["compile"] if cfg["compile"] is None else cfg["compile"]}
     scenarios, skipped = [], []
     for sc_cfg in scenario_configs(cfg, scenario_dir):
         scenario, msg = build_scenario({**sc_cfg, "horizon": cfg["horizon"] or sc_cfg["horizon"]}), None
@@ -162,7 +161,8 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict, scenario_dir: Path) -> R
             raise ConfigError(msg)
         else:
             skipped.append(msg)
-    convergence = trainer["eval_check"] if cfg["check_convergence"] is None else cfg["check_convergence"]
+    check = cfg["check_convergence"]
+    convergence = train_cfg["timing"]["eval"]["check"] if check is None else check
     return Run(ckpt_dir.parent, ckpt_dir, train_cfg, exp, status, controllers, rollout, scenarios, skipped,
                cfg["optimal"], convergence)
 
@@ -219,8 +219,8 @@ def _scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, wr
     if "fnn" in trajs and "Kp" in trajs["fnn"].info:
         figures.plot_gains(trajs["fnn"], path=fig_dir / f"{scenario.name}_fnn_gains.png")
     if scenario.payload and "fnn" in trajs:  # FN output with and without the payload (Fig. 12)
-        ref = scenario_reference(scenario, plant.dof, rollout["control_dt"], plant.robot.dtype, plant.robot.device,
-                                 robot=plant.robot)
+        ref = scenario_reference(scenario, plant.dof, rollout["timing"].control_dt, plant.robot.dtype,
+                                 plant.robot.device, robot=plant.robot)
         with torch.no_grad():
             free = simulate(plant, controllers["fnn"], ref, **rollout)
         figures.plot_fn_output({"without payload": free, f"{scenario.payload:g} kg payload": trajs["fnn"]},

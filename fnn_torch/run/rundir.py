@@ -25,7 +25,7 @@ from omegaconf import OmegaConf
 from ..control.registry import compared_controllers, controller_spec
 from ..schema import ConfigError
 from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
-from .config import build_experiment
+from .config import build_experiment, upgrade_config
 from .serialization import controller_to_dict
 
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",
@@ -99,7 +99,7 @@ class RunDir:
                 raise RunDirError(f"resume=true, but {last} does not exist; the run never saved a checkpoint "
                                   "(start it again without resume=true)")
             data = load_checkpoint(last, kind="last", robot=self.fingerprint)
-            diff = config_diff(data["config"], self.config, ignore=resumable)
+            diff = config_diff(upgrade_config(data["config"]), self.config, ignore=resumable)  # a 0.1 run too
             if diff:
                 raise RunDirError(f"resume=true with a config that differs from the run's in {len(diff)} key(s): "
                                   + "; ".join(diff) + " (only " + ", ".join(resumable) + " may change)")
@@ -167,7 +167,7 @@ def removed_if_left_empty(path: Path, top: Path | None = None):
 
 
 # -- reading a finished (or stopped) run: evaluate.py and export.py ---------------------------------
-RUN_SECTIONS = ("robot", "plant", "controller", "baselines", "trainer")  # what evaluating or exporting a run reads
+RUN_SECTIONS = ("robot", "plant", "controller", "baselines", "trainer", "timing")  # what evaluating/exporting reads
 
 
 def run_experiment(train_cfg: dict, dtype: str, device: str):
@@ -176,11 +176,12 @@ def run_experiment(train_cfg: dict, dtype: str, device: str):
 
 
 def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
-    """(checkpoint dir, training config as plain data) of a train run dir."""
+    """(checkpoint dir, training config as plain data) of a train run dir; a 0.1 run's config in today's keys."""
     config_file = Path(run_dir) / ".hydra" / "config.yaml"
     if not config_file.is_file():
         raise ConfigError(f"{key} {run_dir} has no .hydra/config.yaml; is it a train.py run dir?")
-    return Path(run_dir) / "checkpoints", OmegaConf.to_container(OmegaConf.load(config_file), resolve=True)
+    return Path(run_dir) / "checkpoints", upgrade_config(OmegaConf.to_container(OmegaConf.load(config_file),
+                                                                                 resolve=True))
 
 
 def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
@@ -213,4 +214,4 @@ def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
             setattr(main, slot, trained)
     pid = main if spec.is_pid_baseline else module("pid", "pid")
     fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
-    return compared_controllers(config, exp.nominal, exp.plant, exp.control_dt, main, ffnn, pid, fgs_pid)
+    return compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn, pid, fgs_pid)

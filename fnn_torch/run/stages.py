@@ -181,10 +181,11 @@ def train_ffnn(exp: Experiment, run: RunDir, writer, progress: dict, data=None):
 
 # -- stage 2 ----------------------------------------------------------------------------------------
 def rollout_options(exp: Experiment, compile_mode) -> dict:
+    """:func:`~fnn_torch.sim.rollout.simulate` options of the training rollouts: ``exp.timing`` (timing.train) and
+    the trainer's memory settings."""
     t = exp.config["trainer"]
     budget = t["memory_budget_gb"]
-    return {"dt": t["dt"], "control_dt": exp.control_dt, "integrator": t["integrator"],
-            "truncate_every": t["truncate_every"], "checkpoint_every": t["checkpoint_every"],
+    return {"timing": exp.timing, "truncate_every": t["truncate_every"], "checkpoint_every": t["checkpoint_every"],
             "memory_budget": None if budget is None else budget * 2**30, "compile": compile_mode}
 
 
@@ -318,8 +319,7 @@ def _validate(trainer, validation, name, writer, step, epoch, trainable, best):
 def log_scenario(tag, controller, plant, val_ref, rollout, writer, step, trainable, figures_now):
     """The scenario reference's per-joint RMSE and mean gains (``scenario/*``, ``gains/*``), figures: for watching."""
     with torch.no_grad():
-        traj = simulate(plant, controller, val_ref, dt=rollout["dt"], control_dt=rollout["control_dt"],
-                        integrator=rollout["integrator"])
+        traj = simulate(plant, controller, val_ref, timing=rollout["timing"])
     for j, v in enumerate(traj.error.pow(2).mean((0, 1)).sqrt().tolist()):
         writer.add_scalar(f"scenario/{tag}_rmse_j{j}", v, step)
     for key in ("Kp", "Ki", "Kv", "Kd"):
@@ -353,6 +353,6 @@ def hparams(config: dict) -> dict:
         elif isinstance(value, (int, float, str, bool)):
             flat[prefix] = value
 
-    for section in ("seed", "dtype", "robot", "plant", "controller", "trainer", "task"):
+    for section in ("seed", "dtype", "robot", "plant", "controller", "trainer", "timing", "task"):
         walk(section, config.get(section))
     return flat

@@ -14,6 +14,7 @@ bound a gain by the sampled loop get its ``control_dt`` here, and from nowhere e
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
@@ -32,7 +33,7 @@ from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
 from .proposed import FNNController, NoFeedback
 
 __all__ = ["ControllerSpec", "CONTROLLERS", "controller_spec", "build_ffnn", "build_pid", "pid_feedback",
-           "compared_controllers"]
+           "compared_controllers", "Part", "PARTS", "Tuning", "TUNED_BASELINES", "EXPORTABLE", "role"]
 
 
 # -- config sections --------------------------------------------------------------------------------
@@ -276,36 +277,112 @@ def _mrgs(section, nominal, plant, timing: Timing, ffnn):
     return _through_servo(ctrl, nominal, plant), None
 
 
+# -- what a checkpoint holds -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Part:
+    """A learnable module that checkpoints hold, by its serialization kind (``{kind, model_args, state_dict}``).
+
+    ``args``: what its ``model_args()`` may hold, key -> accepted types ("integer", "number", "bool", "string",
+    "None"; a number is an int or a float, never a bool); ``required``: the keys a file must have;
+    ``rebuild``: ``(model_args, state_dict) -> module`` when the constructor needs more than the arguments
+    (one-line ``ValueError`` otherwise); None: ``cls(**model_args)``.
+    """
+
+    cls: type
+    args: dict
+    required: tuple = ("dof",)
+    rebuild: Optional[Callable] = None
+
+
+def _rebuild_pid(args: dict, state: dict) -> TunablePID:
+    """A TunablePID from its model_args: its dof and gain shape from the state dict (which then sets the gains)."""
+    gains, dof = state.get("gain_weight"), args["dof"]
+    if gains is None or tuple(gains.shape) != (3, dof):
+        got = None if gains is None else tuple(gains.shape)
+        raise ValueError(f"pid state_dict entry 'gain_weight' must have shape (3, {dof}), got {got}")
+    try:
+        return TunablePID(torch.ones(dof), dof=dof, dt=args["dt"], feedforward=args["feedforward"],
+                          integral_limit=args.get("integral_limit", math.inf), output_limit=args.get("output_limit"),
+                          kd_max=args.get("kd_max"))
+    except (TypeError, ValueError, RuntimeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ValueError(f"pid model_args {args} are invalid: {first}") from exc
+
+
+_LIMITS = {"integral_limit": ("number",), "output_limit": ("number", "None")}
+PARTS: dict[str, Part] = {
+    "ffnn": Part(FFNN, {"dof": ("integer",), "hidden": ("integer",), "activation": ("string",),
+                        "all_joints": ("bool",), "bias": ("bool",)}),
+    "fngs": Part(FNGS, {"dof": ("integer",), "membership": ("string",), "use_table1": ("bool",), "dt": ("number",),
+                        **_LIMITS, "min_width": ("number",), "integral": ("string",), "kv_max": ("number", "None")}),
+    "pid": Part(TunablePID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
+                             "kd_max": ("number", "None")}, required=("dof", "dt", "feedforward"),
+                rebuild=_rebuild_pid),
+    "fgs_pid": Part(FuzzyGainPID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
+                                   "defuzzification": ("string",), "kd_max": ("number", "None")},
+                    required=("dof", "dt", "feedforward")),
+}
+
+
 # -- the registry -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
+class Tuning:
+    """A baseline that train.py tunes (unless it is the run's main controller) with the main controller's
+    optimizer and loss, after it, on its own draw of references and plants: the master seed + ``seed_offset``."""
+
+    seed_offset: int
+
+
+@dataclass(frozen=True)
 class ControllerSpec:
-    """How one controller is configured, built, trained and saved."""
+    """How one controller is configured, built, trained, saved, tuned, exported and named in the claims."""
 
     schema: type  # its config section
     build: Callable  # (section, nominal, plant, timing, ffnn) -> (controller, trained part or None)
     uses_ffnn: bool = False  # needs the stage-1 FF-NN
     trains: str | None = None  # trainer.<trains> holds its stage-2 epochs and lr; None: nothing to train
-    checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part
-    kind: str | None = None  # serialization kind of that part (fnn_torch.run.serialization.CONTROLLER_KINDS)
+    checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part (and names its stage)
+    kind: str | None = None  # serialization kind of that part (a key of PARTS)
+    tuned: Tuning | None = None  # a tuned baseline: every run tunes it (stage <checkpoint>), config baselines.<name>
+    export: str | None = None  # exportable (export.py); else why not, in words
+    role: str | None = None  # what the paper's claims call it (fnn_torch.eval.claims)
 
     @property
     def is_pid_baseline(self) -> bool:
-        """Its trained part is the tuned PID baseline itself (pid.pt): no separate baseline to tune."""
-        return self.checkpoint == "pid"
+        """It is itself a tuned baseline (its trained part is that baseline): the run tunes no separate copy."""
+        return self.tuned is not None
+
+    @property
+    def exportable(self) -> bool:
+        return self.export is None
 
 
+_FIXED_LAW = "a fixed law on the nominal model, is not exported yet"
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs"),
+    "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs",
+                          role="proposed"),
     "ffnn_pid": ControllerSpec(FFNNPIDSection, _ffnn_pid, uses_ffnn=True, trains="pid", checkpoint="ffnn_pid",
-                               kind="pid"),
-    "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid"),
-    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid"),
-    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True),
-    "ctc": ControllerSpec(CTCSection, _ctc),
-    "mrgs": ControllerSpec(MRGSSection, _mrgs),
+                               kind="pid", role="FF-NN + PID"),
+    "pid": ControllerSpec(PIDSection, _pid, trains="pid", checkpoint="pid", kind="pid", tuned=Tuning(50_000),
+                          role="tuned PID"),
+    "fgs_pid": ControllerSpec(FGSPIDSection, _fgs_pid, trains="pid", checkpoint="fgs_pid", kind="fgs_pid",
+                              tuned=Tuning(70_000), role="fuzzy PID"),
+    "ffnn": ControllerSpec(FFNNOnlySection, _ffnn_only, uses_ffnn=True, role="FF-NN"),
+    "ctc": ControllerSpec(CTCSection, _ctc, export=_FIXED_LAW, role="CTC"),
+    "mrgs": ControllerSpec(MRGSSection, _mrgs, export=_FIXED_LAW, role="MRGS"),
 }
 BASELINES = ("pid", "fgs_pid", "ctc", "mrgs")  # config keys baselines.<name>: the comparison every run reports
-TUNED_BASELINES = ("pid", "fgs_pid")  # tuned in train.py with the optimizer, loss and budget of the FN-GS (trainer.pid)
+TUNED_BASELINES = tuple(name for name, spec in CONTROLLERS.items() if spec.tuned)  # in the order they are tuned
+EXPORTABLE = tuple(name for name, spec in CONTROLLERS.items() if spec.exportable)
+
+
+def role(name: str) -> str:
+    """The registry name of the controller with claims role ``name`` ("proposed", "tuned PID", "MRGS", ...)."""
+    found = [key for key, spec in CONTROLLERS.items() if spec.role == name]
+    if len(found) != 1:
+        raise KeyError(f"no single controller has role {name!r}; roles: "
+                       f"{', '.join(s.role for s in CONTROLLERS.values() if s.role)}")
+    return found[0]
 
 
 def controller_spec(name: str) -> ControllerSpec:

@@ -25,11 +25,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from ..control.registry import role
+from .evaluation import OPTIMAL
 from .statistics import Interval, mean_interval
 
 __all__ = ["Claim", "CLAIMS", "paper_claims", "format_claims", "runs_by_scenario", "judge"]
 
-MAIN = "fnn"
+# the controllers each claim compares, by the role the registry gives them
+MAIN, PID, ABLATION, MRGS, FFNN_ALONE = (role(r) for r in ("proposed", "tuned PID", "FF-NN + PID", "MRGS", "FF-NN"))
 SATURATED = 0.5
 
 
@@ -129,38 +132,38 @@ def _worst_cell(result: dict, j: int):
 
 CLAIMS = (
     Claim("Fig. 6 (case 1)", "the proposed controller tracks the 1° sine better than a PID", "simulation",
-          ("case1_sine",), "RMSE proposed / tuned PID", 1.0, _on("case1_sine", _ratio(MAIN, "pid", "rmse"))),
+          ("case1_sine",), "RMSE proposed / tuned PID", 1.0, _on("case1_sine", _ratio(MAIN, PID, "rmse"))),
     Claim("issue target (case 1)", "... by ten times or more", "simulation", ("case1_sine",),
-          "RMSE proposed / tuned PID", 0.1, _on("case1_sine", _ratio(MAIN, "pid", "rmse"))),
+          "RMSE proposed / tuned PID", 0.1, _on("case1_sine", _ratio(MAIN, PID, "rmse"))),
     Claim("Fig. 6 (case 1)", "the FN-GS adds to the FF-NN (proposed at least as good as FF-NN + tuned PID)",
           "simulation", ("case1_sine",), "RMSE proposed / FF-NN + PID", 1.0,
-          _on("case1_sine", _ratio(MAIN, "ffnn_pid", "rmse"))),
+          _on("case1_sine", _ratio(MAIN, ABLATION, "rmse"))),
     Claim("Fig. 7 (case 2)", "decoupling: a link is not disturbed by the other's motion", "simulation",
           ("case2_decoupling",), "coupling index proposed / tuned PID", 1.0,
-          _on("case2_decoupling", _ratio(MAIN, "pid", "coupling_index"))),
+          _on("case2_decoupling", _ratio(MAIN, PID, "coupling_index"))),
     Claim("Fig. 8 (case 3)", "the 0.5 rad step starts up without overshoot (≤ 5 %)", "simulation", ("case3_step",),
           "overshoot of the proposed controller [%]", 5.0, _on("case3_step", _metric(MAIN, "overshoot"))),
     Claim("Fig. 8 (case 3)", "the start-up is favorable against model-referenced GS", "simulation", ("case3_step",),
-          "2 % settling time proposed / MRGS", 1.0, _on("case3_step", _ratio(MAIN, "mrgs", "settling_time")),
+          "2 % settling time proposed / MRGS", 1.0, _on("case3_step", _ratio(MAIN, MRGS, "settling_time")),
           undefined_fails=True),
     Claim("Fig. 8 (case 3)", "the start-up is favorable against PID", "simulation", ("case3_step",),
-          "2 % settling time proposed / tuned PID", 1.0, _on("case3_step", _ratio(MAIN, "pid", "settling_time")),
+          "2 % settling time proposed / tuned PID", 1.0, _on("case3_step", _ratio(MAIN, PID, "settling_time")),
           undefined_fails=True),
     Claim("robustness grid", "payload, friction and inertia changes are absorbed (worst cell ≤ 2× nominal)",
           "simulation", ("robustness",), "worst grid RMSE / nominal-point RMSE (proposed)", 2.0,
           _on("robustness", lambda r, j: _worst_cell(r, j) if j == 0 else None)),
     Claim("Fig. 10 (experiment)", "the FF-NN alone follows the 30° 1 Hz sine with the phase lag improved",
           "experiment", ("experiment_sine",), "|lag| FF-NN alone / |lag| tuned PID", 1.0,
-          _on("experiment_sine", _ratio("ffnn", "pid", "lag", absolute=True))),
+          _on("experiment_sine", _ratio(FFNN_ALONE, PID, "lag", absolute=True))),
     Claim("Fig. 11 (experiment)", "the FN-GS removes the stationary friction error near the peaks", "experiment",
           ("experiment_sine",), "error at velocity reversals, proposed / FF-NN alone", 1.0,
-          _on("experiment_sine", _ratio(MAIN, "ffnn", "reversal_rmse"))),
+          _on("experiment_sine", _ratio(MAIN, FFNN_ALONE, "reversal_rmse"))),
     Claim("Fig. 12 (experiment)", "a 1 kg payload is suppressed (RMSE rises ≤ 1.2×)", "experiment",
           ("experiment_sine", "experiment_payload"), "RMSE with / without the payload (proposed)", 1.2,
           _payload_ratio),
     Claim("issue target (experiment)", "the proposed controller is within 1.2× of the best achievable", "experiment",
           ("experiment_sine",), "RMSE proposed / optimal row", 1.2,
-          _on("experiment_sine", _ratio(MAIN, "optimal", "rmse"))),
+          _on("experiment_sine", _ratio(MAIN, OPTIMAL, "rmse"))),
 )
 
 
@@ -178,7 +181,7 @@ def _saturation_note(runs: dict[str, list[dict]], scenarios) -> str:
     sat = _saturation(runs, scenarios)
     if sat is None or sat <= SATURATED:
         return ""
-    best = _saturation(runs, scenarios, "optimal")
+    best = _saturation(runs, scenarios, OPTIMAL)
     if best is None:
         return f"the proposed controller is at its actuator limit {100 * sat:.0f} % of the time: the limit decides"
     return (f"the proposed controller is at its actuator limit {100 * sat:.0f} % of the time, "

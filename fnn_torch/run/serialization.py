@@ -7,20 +7,15 @@ dict of another dof or architecture is refused with a message naming the mismatc
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from ..control.controllers import TunablePID
-from ..control.ffnn import FFNN
-from ..control.fuzzy import FNGS
-from ..control.fuzzy_pid import FuzzyGainPID
+from ..control.registry import PARTS
 
 __all__ = ["CONTROLLER_KINDS", "kind_of", "MODEL_ARGS", "controller_to_dict", "controller_from_dict"]
 
-CONTROLLER_KINDS: dict[str, type[nn.Module]] = {"ffnn": FFNN, "fngs": FNGS, "pid": TunablePID,
-                                                "fgs_pid": FuzzyGainPID}
+# The kinds, their classes and model arguments are the registry's (fnn_torch.control.registry.PARTS).
+CONTROLLER_KINDS: dict[str, type[nn.Module]] = {kind: part.cls for kind, part in PARTS.items()}
 _KIND_OF = {cls: kind for kind, cls in CONTROLLER_KINDS.items()}
 _PLAIN = (str, int, float, bool, type(None))
 
@@ -59,19 +54,7 @@ def controller_to_dict(module: nn.Module) -> dict:
 
 
 # What each kind's model_args may hold: key -> accepted types (a number is an int or a float, never a bool).
-MODEL_ARGS: dict[str, dict[str, tuple[str, ...]]] = {
-    "ffnn": {"dof": ("integer",), "hidden": ("integer",), "activation": ("string",), "all_joints": ("bool",),
-             "bias": ("bool",)},
-    "fngs": {"dof": ("integer",), "membership": ("string",), "use_table1": ("bool",), "dt": ("number",),
-             "integral_limit": ("number",), "output_limit": ("number", "None"), "min_width": ("number",),
-             "integral": ("string",), "kv_max": ("number", "None")},
-    "pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
-            "output_limit": ("number", "None"), "kd_max": ("number", "None")},
-    "fgs_pid": {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), "integral_limit": ("number",),
-                "output_limit": ("number", "None"), "defuzzification": ("string",), "kd_max": ("number", "None")},
-}
-_REQUIRED_ARGS = {"ffnn": ("dof",), "fngs": ("dof",), "pid": ("dof", "dt", "feedforward"),
-                  "fgs_pid": ("dof", "dt", "feedforward")}
+MODEL_ARGS: dict[str, dict[str, tuple[str, ...]]] = {kind: part.args for kind, part in PARTS.items()}
 _IS = {
     "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
     "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
@@ -110,7 +93,7 @@ def _from_dict(data, kind: str | None, dof: int | None) -> nn.Module:
     if dof is not None and args["dof"] != dof:
         raise ValueError(f"{got} controller is for {args['dof']} joints, but the robot has {dof}")
     state = _check_state_dict(got, data["state_dict"])
-    module = _build(CONTROLLER_KINDS[got], args, state)
+    module = _build(got, args, state)
     expected = module.state_dict()
     missing, unexpected = set(expected) - set(state), set(state) - set(expected)
     if missing or unexpected:
@@ -136,7 +119,7 @@ def _check_model_args(kind: str, args) -> dict:
     if unknown:
         raise ValueError(f"{kind} model_args has unknown keys {sorted(map(str, unknown))}; "
                          f"a {kind} controller takes {', '.join(schema)}")
-    missing = [k for k in _REQUIRED_ARGS[kind] if k not in args]
+    missing = [k for k in PARTS[kind].required if k not in args]
     if missing:
         raise ValueError(f"{kind} model_args lacks {', '.join(missing)}")
     for key, value in args.items():
@@ -166,21 +149,12 @@ def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
-def _build(cls, args: dict, state: dict) -> nn.Module:
-    """Construct ``cls`` from its model_args (gains are placeholders: the state dict overwrites them)."""
-    if cls in (FFNN, FNGS, FuzzyGainPID):
-        try:
-            return cls(**args)
-        except (TypeError, ValueError, RuntimeError) as exc:  # a value the constructor refuses
-            raise ValueError(f"{_KIND_OF[cls]} model_args {args} are invalid: {_first_line(exc)}") from exc
-    gains = state.get("gain_weight")
-    dof = args["dof"]
-    if gains is None or tuple(gains.shape) != (3, dof):
-        got = None if gains is None else tuple(gains.shape)
-        raise ValueError(f"pid state_dict entry 'gain_weight' must have shape (3, {dof}), got {got}")
-    limit = args.get("integral_limit", math.inf)
+def _build(kind: str, args: dict, state: dict) -> nn.Module:
+    """Construct the ``kind`` from its model_args (gains are placeholders: the state dict overwrites them)."""
+    part = PARTS[kind]
+    if part.rebuild is not None:
+        return part.rebuild(args, state)
     try:
-        return TunablePID(torch.ones(dof), dof=dof, dt=args["dt"], feedforward=args["feedforward"],
-                          integral_limit=limit, output_limit=args.get("output_limit"), kd_max=args.get("kd_max"))
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"pid model_args {args} are invalid: {_first_line(exc)}") from exc
+        return part.cls(**args)
+    except (TypeError, ValueError, RuntimeError) as exc:  # a value the constructor refuses
+        raise ValueError(f"{kind} model_args {args} are invalid: {_first_line(exc)}") from exc

@@ -29,7 +29,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 
-from fnn_torch.control.registry import build_pid, compared_controllers, controller_spec
+from fnn_torch.control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
 from fnn_torch.eval.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
 from fnn_torch.run.cli import run_cli, save_config_dir
 from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, eval_timing, validate
@@ -56,14 +56,13 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
     exp = build_experiment(config)
     main_name = config["controller"]["name"]
     spec = controller_spec(main_name)
-    tune_baseline = not spec.is_pid_baseline  # the plain PID baseline, unless it is the main controller
-    tune_fgs = main_name != "fgs_pid"  # the fuzzy gain-scheduled PID baseline, likewise
+    tuned = {n: CONTROLLERS[n] for n in TUNED_BASELINES if n != main_name}  # the tuned baselines it is not itself
     plan = Plan(ffnn=trainer["ffnn"]["iterations"] if spec.uses_ffnn else 0,
                 main=trainer[spec.trains]["epochs"] if spec.trains else 0,
-                pid=trainer["pid"]["epochs"] if tune_baseline else 0,
-                fgs_pid=trainer["pid"]["epochs"] if tune_fgs else 0)
+                tuned={b.checkpoint: trainer[b.trains]["epochs"] for b in tuned.values()})
     steps = round(task["horizon"] / exp.control_dt) + 1  # control instants per stage-2 rollout
-    rollout = rollout_options(exp, worth_compiling(trainer["compile"], exp.device, steps * max(plan.main, plan.pid)))
+    longest = max(plan.main, *plan.tuned.values())  # epochs of the longest stage 2
+    rollout = rollout_options(exp, worth_compiling(trainer["compile"], exp.device, steps * longest))
     scenario = build_scenario(config["scenario"])
     val_scenario = dataclasses.replace(scenario, horizon=min(scenario.horizon, trainer["val_horizon"]))
     val_ref = scenario_reference(val_scenario, exp.dof, exp.control_dt, exp.dtype, exp.device, robot=exp.nominal)
@@ -100,24 +99,18 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
                                                      seed_offset=0):
                 return float("nan")
 
-            # -- the PID baseline, tuned with the same optimizer, loss and budget
-            pid = build_pid(config["baselines"]["pid"], exp.nominal, exp.plant.mode, exp.control_dt,
-                            servo=exp.plant.servo)
-            if tune_baseline and not train_closed_loop(exp, run, writer, progress, "pid", "pid", pid, pid,
-                                                       trainer["pid"], plan, val_ref, rollout, seed_offset=50_000,
-                                                       epochs_before=plan.main):
-                return float("nan")
-
-            # -- the fuzzy gain-scheduled PID baseline (Zhao et al. 1993), the same optimizer, loss and budget
-            fgs_pid, _ = exp.build_controller("fgs_pid", config["baselines"]["fgs_pid"])
-            if tune_fgs and not train_closed_loop(exp, run, writer, progress, "fgs_pid", "fgs_pid", fgs_pid, fgs_pid,
-                                                  trainer["pid"], plan, val_ref, rollout, seed_offset=70_000,
-                                                  epochs_before=plan.main + plan.pid):
-                return float("nan")
+            # -- the tuned baselines (PID, fuzzy gain-scheduled PID): the same optimizer, loss and budget
+            baselines = {main_name: main} if spec.tuned else {}
+            for name, b in tuned.items():
+                baselines[name], part = exp.build_controller(name, config["baselines"][name])
+                if not train_closed_loop(exp, run, writer, progress, b.checkpoint, b.checkpoint, baselines[name],
+                                         part, trainer[b.trains], plan, val_ref, rollout,
+                                         seed_offset=b.tuned.seed_offset,
+                                         epochs_before=plan.first_step(b.checkpoint) - plan.ffnn):
+                    return float("nan")
 
             # -- evaluation on the default scenario (the evaluator's code path)
-            controllers = compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn,
-                                               pid if tune_baseline else main, fgs_pid if tune_fgs else main)
+            controllers = compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn, baselines)
             eval_scenario = dataclasses.replace(scenario, horizon=trainer["eval_horizon"])
             result = evaluate_scenario(eval_scenario, exp.plant, controllers, timing=eval_timing(config),
                                        compile=trainer["compile"], convergence=config["timing"]["eval"]["check"])

@@ -128,3 +128,29 @@ def test_flat_path_of_0_1_still_imports_every_public_name(old):
     missing = [n for n in FLAT_API[old] if not hasattr(module, n)]
     assert not missing, f"fnn_torch.{old} lost {missing}"
     exec(f"from fnn_torch.{old} import {', '.join(FLAT_API[old]) or 'annotations'}", {})  # noqa: S102
+
+
+# -- a controller is complete in its registry entry -----------------------------------------------------------
+NAMED_NOWHERE_ELSE = ("train.py", "fnn_torch/run/stages.py", "fnn_torch/run/rundir.py",
+                      "fnn_torch/run/serialization.py", "fnn_torch/run/export.py", "fnn_torch/eval/claims.py")
+
+
+def _string_constants(source: str) -> set[str]:
+    """Every string literal in ``source`` outside docstrings and f-string text."""
+    tree = ast.parse(source)
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef)) and n.body
+            and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    return {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and id(n) not in docs}
+
+
+@pytest.mark.parametrize("path", NAMED_NOWHERE_ELSE)
+def test_no_controller_name_outside_the_registry(path):
+    """A controller is wired through its registry entry only. The FF-NN's stage-1 part is named "ffnn" like the
+    controller that is the FF-NN alone; as the stage and checkpoint of stage 1 it is allowed."""
+    from fnn_torch.control.registry import CONTROLLERS
+
+    names = set(CONTROLLERS) - {"ffnn"}
+    found = sorted(_string_constants((PKG.parent / path).read_text()) & names)
+    assert not found, f"{path} names the controllers {found}; read them from fnn_torch.control.registry"

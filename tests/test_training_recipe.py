@@ -146,7 +146,7 @@ def test_the_checkpoint_holds_the_epoch_best_on_the_validation_set(smoke_run):
                                 loss=t["loss"])
     assert trainer.validation_loss(*validation_set(exp))["loss"] == pytest.approx(val_loss, rel=1e-10)
     # ... and it is the lowest of the logged validation curve (epochs 0, 2, 4 before their step, 6 after the last)
-    plan = Plan(ffnn=t["ffnn"]["iterations"], main=6, pid=3, fgs_pid=3)
+    plan = Plan(ffnn=t["ffnn"]["iterations"], main=6, tuned={"pid": 3, "fgs_pid": 3})
     curve = {e.step - plan.first_step("main"): e.value for e in accumulator(run / "tb").Scalars("val/fngs_loss")}
     assert sorted(curve) == [0, 2, 4, 6]
     assert min(curve, key=curve.get) == best_epoch
@@ -166,7 +166,7 @@ def test_the_fuzzy_pid_baseline_is_tuned_and_compared(smoke_run):
     rows = [line.split("|")[1].strip() for line in (run / "eval.md").read_text().splitlines() if line.startswith("| ")]
     assert rows[1:] == ["fnn", "pid", "fgs_pid", "ctc", "mrgs", "ffnn_pid", "ffnn"]
     steps = [e.step for e in accumulator(run / "tb").Scalars("fgs_pid/loss")]
-    plan = Plan(ffnn=exp.config["trainer"]["ffnn"]["iterations"], main=6, pid=3, fgs_pid=3)
+    plan = Plan(ffnn=exp.config["trainer"]["ffnn"]["iterations"], main=6, tuned={"pid": 3, "fgs_pid": 3})
     assert steps == [plan.first_step("fgs_pid") + e for e in range(3)]  # after the PID's on the shared axis
 
 

@@ -33,7 +33,8 @@ from .fuzzy_pid import DEFUZZIFICATIONS, FuzzyGainPID, build_fgs_pid
 from .proposed import FNNController, NoFeedback
 
 __all__ = ["ControllerSpec", "CONTROLLERS", "controller_spec", "build_ffnn", "build_pid", "pid_feedback",
-           "compared_controllers", "Part", "PARTS", "Tuning", "TUNED_BASELINES", "EXPORTABLE", "role"]
+           "compared_controllers", "Part", "PARTS", "Tuning", "TUNED_BASELINES", "EXPORTABLE", "role",
+           "composed_of"]
 
 
 # -- config sections --------------------------------------------------------------------------------
@@ -292,6 +293,7 @@ class Part:
     args: dict
     required: tuple = ("dof",)
     rebuild: Optional[Callable] = None
+    kernel: int | None = None  # the exported step's feedback kernel (export flags[3], a file-format code); None: none
 
 
 def _rebuild_pid(args: dict, state: dict) -> TunablePID:
@@ -314,13 +316,14 @@ PARTS: dict[str, Part] = {
     "ffnn": Part(FFNN, {"dof": ("integer",), "hidden": ("integer",), "activation": ("string",),
                         "all_joints": ("bool",), "bias": ("bool",)}),
     "fngs": Part(FNGS, {"dof": ("integer",), "membership": ("string",), "use_table1": ("bool",), "dt": ("number",),
-                        **_LIMITS, "min_width": ("number",), "integral": ("string",), "kv_max": ("number", "None")}),
+                        **_LIMITS, "min_width": ("number",), "integral": ("string",), "kv_max": ("number", "None")},
+                kernel=1),
     "pid": Part(TunablePID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
                              "kd_max": ("number", "None")}, required=("dof", "dt", "feedforward"),
-                rebuild=_rebuild_pid),
+                rebuild=_rebuild_pid, kernel=2),
     "fgs_pid": Part(FuzzyGainPID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
                                    "defuzzification": ("string",), "kd_max": ("number", "None")},
-                    required=("dof", "dt", "feedforward")),
+                    required=("dof", "dt", "feedforward"), kernel=3),
 }
 
 
@@ -344,7 +347,7 @@ class ControllerSpec:
     checkpoint: str | None = None  # checkpoints/<checkpoint>.pt holds the trained part (and names its stage)
     kind: str | None = None  # serialization kind of that part (a key of PARTS)
     tuned: Tuning | None = None  # a tuned baseline: every run tunes it (stage <checkpoint>), config baselines.<name>
-    export: str | None = None  # exportable (export.py); else why not, in words
+    export: str | None = None  # None: exportable (export.py); else why it is not, in words
     role: str | None = None  # what the paper's claims call it (fnn_torch.eval.claims)
 
     @property
@@ -357,7 +360,7 @@ class ControllerSpec:
         return self.export is None
 
 
-_FIXED_LAW = "a fixed law on the nominal model, is not exported yet"
+_FIXED_LAW = "a fixed law on the nominal model"
 CONTROLLERS: dict[str, ControllerSpec] = {
     "fnn": ControllerSpec(FNNSection, _fnn, uses_ffnn=True, trains="fngs", checkpoint="fngs", kind="fngs",
                           role="proposed"),
@@ -376,6 +379,13 @@ TUNED_BASELINES = tuple(name for name, spec in CONTROLLERS.items() if spec.tuned
 EXPORTABLE = tuple(name for name, spec in CONTROLLERS.items() if spec.exportable)
 
 
+def composed_of(uses_ffnn: bool, kind: str | None) -> str | None:
+    """The registry name of the exportable controller made of the FF-NN (or not) and a part of ``kind`` (None: no
+    trained part), or None when no entry is."""
+    return next((name for name, spec in CONTROLLERS.items()
+                 if spec.exportable and spec.uses_ffnn == uses_ffnn and spec.kind == kind), None)
+
+
 def role(name: str) -> str:
     """The registry name of the controller with claims role ``name`` ("proposed", "tuned PID", "MRGS", ...)."""
     found = [key for key, spec in CONTROLLERS.items() if spec.role == name]
@@ -392,19 +402,24 @@ def controller_spec(name: str) -> ControllerSpec:
 
 
 def compared_controllers(config: dict, nominal: RobotModel, plant: Plant, timing: Timing, main: nn.Module | None,
-                         ffnn: FFNN | None, pid: TunablePID | None, fgs_pid: FuzzyGainPID | None = None) -> dict:
-    """Every controller of a comparison table: the main one, the tuned PID and fuzzy gain-scheduled PID, CTC,
-    MRGS, FF-NN + PID and the FF-NN alone.
+                         ffnn: FFNN | None, tuned: dict | TunablePID | None = None,
+                         fgs_pid: FuzzyGainPID | None = None) -> dict:
+    """Every controller of a comparison table: the main one, the tuned baselines (PID, fuzzy gain-scheduled PID),
+    CTC, MRGS, FF-NN + PID and the FF-NN alone.
 
-    ``main`` is the run's controller (None when its checkpoint is absent), ``pid`` and ``fgs_pid`` the tuned
-    baselines (None if not trained); ``timing`` the training loop's (its control period builds CTC, MRGS, the
-    FF-NN alone). Shared by the end-of-training table and ``evaluate.py``.
+    ``main`` is the run's controller (None when its checkpoint is absent); ``tuned`` ``{name: module}`` of the
+    tuned baselines (:data:`TUNED_BASELINES`; a missing or None entry was not trained; 0.1's two arguments, the
+    tuned PID and the fuzzy PID, are still taken); ``timing`` the training loop's (its control period builds CTC,
+    MRGS, the FF-NN alone). Shared by the end-of-training table and ``evaluate.py``.
     """
+    if not isinstance(tuned, dict):
+        tuned = {"pid": tuned, "fgs_pid": fgs_pid}
     name = config["controller"]["name"]
     out = {} if main is None else {name: main}
-    for baseline, tuned in (("pid", pid), ("fgs_pid", fgs_pid)):
-        if tuned is not None:
-            out.setdefault(baseline, tuned)
+    for baseline in TUNED_BASELINES:
+        if tuned.get(baseline) is not None:
+            out.setdefault(baseline, tuned[baseline])
+    pid = tuned.get("pid")
     for baseline in ("ctc", "mrgs"):
         if baseline not in out:
             out[baseline] = CONTROLLERS[baseline].build(config["baselines"][baseline], nominal, plant, timing,

@@ -48,18 +48,19 @@ from ..control.ffnn import FFNN
 from ..control.fuzzy import FNGS
 from ..control.fuzzy_pid import FuzzyGainPID
 from ..control.proposed import FNNController, NoFeedback
+from ..control.registry import CONTROLLERS, EXPORTABLE, PARTS, composed_of
 from ..model.robot import RobotModel
+from .serialization import kind_of
 
 __all__ = ["FORMATS", "EXPORTABLE", "ExportError", "export_controller", "export_run", "load_exported",
            "controller_parameters"]
 
 FORMATS = ("numpy", "numba")
-EXPORTABLE = ("fnn", "ffnn_pid", "pid", "fgs_pid", "ffnn")  # registry names export_run accepts
 FORMAT_VERSION = 1
 
 # flags[...] of the kernel (int64): what the step computes
 FF_KINDS = {"none": 0, "linear": 1, "tanh": 2}  # flags[0]; flags[1] all_joints, flags[2] output bias
-FB_KINDS = {"none": 0, "fngs": 1, "pid": 2, "fgs_pid": 3}  # flags[3]
+FB_KINDS = {"none": 0, **{kind: p.kernel for kind, p in PARTS.items() if p.kernel}}  # flags[3], by part kind
 MEMBERSHIPS = {"gaussian": 0, "bell": 1, "triangular": 2}  # flags[4] of the FN-GS
 DEFUZZIFICATIONS = {"singleton": 0, "paper": 1}  # flags[4] of the fuzzy gain-scheduled PID
 COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u_fb, RNEA(q, q̇, u_fb)
@@ -506,6 +507,7 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
               "fgs_scales": np.ones((2, n)), "fgs_tables": np.zeros((3, 7, 7))}
     if isinstance(fb, NoFeedback):
         return arrays, {"feedback": "none"}, [FB_KINDS["none"], 0, 0, 0], [fb.dt, math.inf, 0.0]
+    part = kind_of(fb)
     limit = getattr(fb, "output_limit", None)
     scalars = [fb.dt, fb.integral_limit, 0.0 if limit is None else float(limit)]
     if isinstance(fb, FNGS):
@@ -514,24 +516,23 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
                               f'{", ".join(MEMBERSHIPS)}')
         arrays.update(centers=_np(fb.centers), widths=_np(fb.widths), scales=_np(fb.scales),
                       rule_gains=_np(fb.rule_gains))
-        options = {"feedback": "fngs", "membership": fb.membership, "use_table1": fb.use_table1,
+        options = {"feedback": part, "membership": fb.membership, "use_table1": fb.use_table1,
                    "min_width": fb.min_width, "integral": fb.integral, "kv_max": fb.kv_max}
-        kind = FB_KINDS["fngs"]
     elif isinstance(fb, TunablePID):
         arrays["pid_gains"] = _np(fb.gains)
-        options, kind = {"feedback": "pid"}, FB_KINDS["pid"]
+        options = {"feedback": part}
     elif isinstance(fb, FuzzyGainPID):
         if fb.defuzzification not in DEFUZZIFICATIONS:
             raise ExportError(f'defuzzification "{fb.defuzzification}" cannot be exported; exportable: '
                               f'{", ".join(DEFUZZIFICATIONS)}')
         arrays.update(fgs_ranges=_np(fb.ranges), fgs_scales=_np(fb.scales),
                       fgs_tables=np.stack([_np(fb.kp_big), _np(fb.kd_big), _np(fb.alpha_rules)]))
-        options = {"feedback": "fgs_pid", "defuzzification": fb.defuzzification}
-        kind = FB_KINDS["fgs_pid"]
+        options = {"feedback": part, "defuzzification": fb.defuzzification}
     else:
         raise ExportError(f"feedback part {type(fb).__name__} cannot be exported; exportable: FNGS, TunablePID, "
                           "FuzzyGainPID, NoFeedback")
     options.update(integral_limit=fb.integral_limit, output_limit=limit)
+    kind = FB_KINDS[part]
     mode_flag = MEMBERSHIPS[fb.membership] if kind == 1 else (DEFUZZIFICATIONS[fb.defuzzification] if kind == 3 else 0)
     incremental = int(kind == 1 and fb.integral == "incremental")
     return arrays, options, [kind, mode_flag, int(limit is not None), incremental], scalars
@@ -590,10 +591,10 @@ def controller_parameters(controller, nominal: RobotModel, mode: str) -> tuple[d
             if controller.nominal.fingerprint() != nominal.fingerprint():
                 raise ExportError("the controller's decoupling model is not the nominal model given "
                                   f"({controller.nominal.fingerprint()} vs {nominal.fingerprint()})")
-        kinds = {FNGS: "fnn", TunablePID: "ffnn_pid", FuzzyGainPID: "ffnn_fgs_pid", NoFeedback: "ffnn"}
-        kind = kinds.get(type(fb), type(fb).__name__)
+        part = None if isinstance(fb, NoFeedback) else kind_of(fb)
+        kind = composed_of(True, part) or f"ffnn_{part or type(fb).__name__}"  # FF-NN + a feedback of no entry
     elif isinstance(controller, (TunablePID, FuzzyGainPID)):
-        ff, fb, kind = None, controller, "pid" if isinstance(controller, TunablePID) else "fgs_pid"
+        ff, fb, kind = None, controller, composed_of(False, kind_of(controller))
         position_ff = int(controller.feedforward == "position")
     else:
         raise ExportError(f"controller {type(controller).__name__} cannot be exported; exportable: FNNController "
@@ -753,7 +754,7 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
     main_name = train_cfg["controller"]["name"]
     name = controller or main_name
     if name not in EXPORTABLE:
-        why = "(a fixed law on the nominal model) is not exported yet" if name in ("ctc", "mrgs") else "is unknown"
+        why = f"({CONTROLLERS[name].export}) is not exported yet" if name in CONTROLLERS else "is unknown"
         raise ExportError(f"controller {name!r} {why}; exportable: {', '.join(EXPORTABLE)}")
     out_dir = Path(out_dir) if out_dir else Path("outputs") / "export" / f"{run_dir.name}-{name}-{format}"
     _check_out_dir(out_dir, overwrite)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from ..control.registry import compared_controllers, controller_spec
+from ..control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
 from ..schema import ConfigError
 from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
 from .config import build_experiment, upgrade_config
@@ -31,7 +31,8 @@ from .serialization import controller_to_dict
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",
            "load_controllers", "RUN_SECTIONS", "run_experiment"]
 
-STAGES = ("ffnn", "main", "pid", "fgs_pid", "eval", "done")  # a run's stages in order; last.pt says which one it is in
+# a run's stages in order (last.pt says which one it is in): stage 1, stage 2, each tuned baseline, the evaluation
+STAGES = ("ffnn", "main", *(CONTROLLERS[name].checkpoint for name in TUNED_BASELINES), "eval", "done")
 OUTPUTS = ("checkpoints", "tb", "eval.md", ".hydra")  # what a run writes (what overwrite=true removes)
 
 
@@ -212,6 +213,5 @@ def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
         elif trainable is not None:  # the checkpoint's own module (its model_args: integral form, bounds, dt)
             slot = next(attr for attr, child in main.named_children() if child is trainable)
             setattr(main, slot, trained)
-    pid = main if spec.is_pid_baseline else module("pid", "pid")
-    fgs_pid = main if name == "fgs_pid" else module("fgs_pid", "fgs_pid")
-    return compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn, pid, fgs_pid)
+    tuned = {b: main if b == name else module(CONTROLLERS[b].checkpoint, CONTROLLERS[b].kind) for b in TUNED_BASELINES}
+    return compared_controllers(config, exp.nominal, exp.plant, exp.timing, main, ffnn, tuned)

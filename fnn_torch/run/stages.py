@@ -11,7 +11,7 @@ Training seeds: epoch e of the main controller draws from ``seed·100003 + e``, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tqdm import tqdm
@@ -33,16 +33,17 @@ __all__ = ["Plan", "finished", "log_samples", "train_ffnn", "train_closed_loop",
 
 @dataclass(frozen=True)
 class Plan:
-    """Steps per stage (stage-1 iterations, epochs of the main controller and of the tuned baselines)."""
+    """Steps per stage: stage-1 iterations, epochs of the main controller, and ``tuned``, ``{stage: epochs}`` of
+    each tuned baseline (its stage is its checkpoint's name; one left out is not tuned)."""
 
     ffnn: int
     main: int
-    pid: int
-    fgs_pid: int = 0
+    tuned: dict = field(default_factory=dict)
 
     def first_step(self, stage: str) -> int:
-        """Where ``stage`` starts on TensorBoard's x-axis."""
-        order = (("ffnn", self.ffnn), ("main", self.main), ("pid", self.pid), ("fgs_pid", self.fgs_pid))
+        """Where ``stage`` starts on TensorBoard's x-axis (the stages in the order of :data:`STAGES`)."""
+        steps = {"ffnn": self.ffnn, "main": self.main, **self.tuned}
+        order = [(s, steps.get(s, 0)) for s in STAGES]
         step = 0
         for name, steps in order:
             if name == stage:

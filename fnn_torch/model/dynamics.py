@@ -10,8 +10,9 @@ Conventions
 -----------
 * Spatial vectors are angular-first, ``(ω, v)`` for motion and ``(n, f)`` for force, in the
   coordinates of the body they belong to; ``v`` is the velocity of the body-fixed point at the
-  body frame's origin. The small-batch algorithms use 6-vectors and 6x6 transforms (layout
-  below); the component-first RNEA and ABA keep the two 3-vector halves as separate tensors.
+  body frame's origin. The RNEA and the ABA are written once and run in either of two layouts
+  (below): 6-vectors and 6x6 transforms for small batches, the two 3-vector halves as separate
+  tensors (component-first) for large ones; the other algorithms use the 6D layout.
 * ``R_i``, ``p_i``: orientation and origin of body i's frame in its parent's frame, so the
   motion transform parent → child is ``ω_i = R_iᵀ ω_λ``, ``v_i = R_iᵀ (v_λ + ω_λ × p_i)`` and the
   force transform child → parent is ``f_λ = R_i f_i``, ``n_λ = R_i n_i + p_i × R_i f_i``.
@@ -181,12 +182,11 @@ class ModelData:
         Sw, Su = _skew(S[:, :3]), _skew(S[:, 3:])
         self.nSxT = -_blocks(Sw, z33, Su, Sw).mT.contiguous()  # (-(S_i ×))ᵀ (n, 6, 6)
 
-        # component-first layout, per joint: R0, R1, R2 (3, 3, 1); p_tree, R_tree a (3, 1);
-        # [a]×, [p_tree]× (3, 3, 1), a (3, 1)
+        # component-first layout, per joint: R0, R1, R2 (3, 3, 1); p_tree, R_tree a (3, 1); [p_tree]× (3, 3, 1);
+        # a (3, 1)
         self.R3 = list(zip(*(x.unsqueeze(-1).unbind(0) for x in (self.R0, self.R1, self.R2))))
         self.p3 = list(zip(self.P0.unbind(0), Rta.unbind(0)))
-        self.K3 = [(Ka.unsqueeze(-1), Pa.unsqueeze(-1), a.unsqueeze(-1))
-                   for Ka, Pa, a in zip(K.unbind(0), P0.unbind(0), axis.unbind(0))]
+        self.Px3, self.a3 = [x.unsqueeze(-1) for x in P0.unbind(0)], [x.unsqueeze(-1) for x in axis.unbind(0)]
 
     def poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(R_i, p_i) of every body in its parent, (..., n, 3, 3) and (..., n, 3, 1), for q (..., n)."""
@@ -301,6 +301,12 @@ def _build_spatial_inertia(robot: RobotModel) -> tuple[torch.Tensor, torch.Tenso
 # ---------------------------------------------------------------------------------------------
 # Two layouts of the same recursions
 #
+# The RNEA and the ABA are written once (:func:`_rnea_tree`, :func:`_aba_tree`) over a layout: an
+# object that holds the joint transforms X_i(q) of one call and supplies the few spatial primitives
+# the recursions are made of (X_i x, X_iᵀ f, S_i s, Sᵀ f, v × S_i s, v ×* f, I x, Xᵀ I X). Values
+# are opaque to the recursions: a layout may hold all bodies stacked (then a step that does not
+# recurse is one operation for all of them), and a zero half of a spatial vector may be None.
+#
 # 6D layout (small batches, fewest operations): the batch is flattened to B. Per body, spatial
 # vectors are columns (B, 6, 1) and X_i is (B, 6, 6), so each step of a recursion is one fused
 # product (baddbmm). Stacked over bodies, body-first, vectors are rows (n, B, 6), so a product with
@@ -309,14 +315,16 @@ def _build_spatial_inertia(robot: RobotModel) -> tuple[torch.Tensor, torch.Tenso
 #
 # Component-first layout (large batches, struct of arrays): the batch is the last dimension and
 # every spatial quantity is split into 3-vector halves (3, B) and 3x3 blocks (3, 3, B), so a step
-# is a few large elementwise kernels instead of tiny 6x6 batched matmuls, at 3-20x the operations
-# (RNEA two_link 423 vs 48, puma560 1403 vs 60; ABA 199 vs 69, 751 vs 133).
+# is a few large elementwise kernels instead of tiny 6x6 batched matmuls, at 2-6x the operations
+# (RNEA two_link 113 vs 48, puma560 377 vs 60; ABA 194 vs 69, 758 vs 133).
 #
 # The batch size from which the component-first layout is faster, per device type and algorithm.
 # The CPU values are measured (2-core CPU, one thread, two_link and puma560: RNEA ~1100-1500,
-# ABA ~400-500). CUDA is a guess, not measured (no GPU here): every kernel launch costs about the
-# same until a kernel fills the device, so the layout with far fewer operations (6D) should win
-# until the batch is in the tens of thousands. Other device types use the CPU values.
+# ABA ~400-500; the RNEA's was measured before its component-first steps took the ABA's primitives,
+# at 3.7x fewer operations, so it may now be lower). CUDA is a guess, not measured (no GPU here):
+# every kernel launch costs about the same until a kernel fills the device, so the layout with far
+# fewer operations (6D) should win until the batch is in the tens of thousands. Other device types
+# use the CPU values.
 # ---------------------------------------------------------------------------------------------
 _COMPONENT_FIRST_FROM = {
     "cpu": {"rnea": 1100, "aba": 512},
@@ -327,6 +335,31 @@ _COMPONENT_FIRST_FROM = {
 def _component_first(algorithm: str, device: torch.device, B: int) -> bool:
     """Whether ``algorithm`` ("rnea" or "aba") runs a batch of B in the component-first layout."""
     return B >= _COMPONENT_FIRST_FROM.get(device.type, _COMPONENT_FIRST_FROM["cpu"])[algorithm]
+
+
+def _layout(algorithm: str, robot: RobotModel, data: ModelData, q: torch.Tensor, batch: torch.Size):
+    """The layout ``algorithm`` runs a batch of shape ``batch`` in, with the joint transforms at q."""
+    cls = _ComponentFirst if _component_first(algorithm, q.device, batch.numel()) else _Spatial6D
+    return cls(algorithm, robot, data, q, batch)
+
+
+def _forward(L, b, base=None):
+    """x_i = X_i x_λ + b_i from the base outwards, with x_λ = base at a root (0 when None)."""
+    b, x = L.bodies(b), [None] * L.n
+    for i, lam in enumerate(L.parents):
+        x_lam = base if lam < 0 else x[lam]
+        x[i] = b[i] if x_lam is None else L.to_child(i, x_lam, b[i])
+    return L.stack(x)
+
+
+def _backward(L, f) -> list:
+    """f_λ += X_iᵀ f_i from the leaves inwards (each body's f then holds its subtree's), per body."""
+    f = list(L.bodies(f))
+    for i in reversed(range(L.n)):
+        lam = L.parents[i]
+        if lam >= 0:
+            f[lam] = L.to_parent(i, f[i], f[lam])
+    return f
 
 
 def _body_first(x: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -357,43 +390,133 @@ def _crf(v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     return torch.cat([cross(w, fn) + cross(u, ff), cross(w, ff)], -1)
 
 
-def _forward_pass(parents, X, b, base=None) -> list[torch.Tensor]:
-    """x_i = X_i x_λ + b_i from the base outwards, with x_λ = base (B, 6, 1) at the root (0 when None)."""
-    x = [None] * len(b)
-    for i, lam in enumerate(parents):
-        if lam >= 0:
-            x[i] = torch.baddbmm(b[i], X[i], x[lam])
-        else:
-            x[i] = b[i] if base is None else torch.baddbmm(b[i], X[i], base)
-    return x
+class _Spatial6D:
+    """The 6D layout. Joint values are (n, B, 1, 1); the spatial vectors of all bodies are stacked as
+    rows (n, B, 6) or columns (n, B, 6, 1), one body's is a column (B, 6, 1); I^A_i is (B, 6, 6);
+    D⁻¹ U_i is kept as a column and a row."""
+
+    def __init__(self, algorithm: str, robot: RobotModel, data: ModelData, q: torch.Tensor, batch: torch.Size):
+        self.robot, self.data, self.batch = robot, data, batch
+        n, B = self.n, self.B = data.n, batch.numel()
+        self.parents = data.parents
+        self.I, self.It = _spatial_inertia(robot, data, batch)  # I_i and I_iᵀ
+        X = data.motion_transforms(_body_first(q, batch))  # (n, B, 6, 6)
+        self.X, self.Xt = X.unbind(0), X.mT.unbind(0)
+        if algorithm == "aba":  # S_i (B, 6, 1) and S_iᵀ (B, 1, 6) for bmm
+            self.S, self.St = data.S.expand(n, B, 6, 1).unbind(0), data.St.expand(n, B, 1, 6).unbind(0)
+
+    def joints(self, x):
+        return _body_first(x, self.batch)  # (n, B, 1, 1)
+
+    def armature(self):
+        a = self.robot.armature
+        return a.reshape(self.n, 1, 1, 1) if a.dim() == 1 else _body_first(a, self.batch)
+
+    def bodies(self, x):  # (n, B, 6, 1) or rows (n, B, 6) -> (B, 6, 1) each
+        return (x if x.dim() == 4 else x.view(self.n, self.B, 6, 1)).unbind(0)
+
+    def stack(self, xs):
+        return torch.stack(xs).view(self.n, self.B, 6)  # rows (n, B, 6)
+
+    def base_acceleration(self):
+        return self.data.a0.expand(self.B, 6, 1)  # a_0 = (0, -g)
+
+    # all bodies at once
+    def joint_motion(self, s, add=None):  # S_i s_i (+ add)
+        return self.data.S * s if add is None else torch.addcmul(add, self.data.S, s)
+
+    def cross_joint(self, v, s):  # v_i × S_i s_i = -s_i (S_i ×) v_i
+        return _rows_times(v, self.data.nSxT).view(self.n, self.B, 6, 1) * s
+
+    def inertia_times(self, x):  # I_i x_i, rows
+        return _rows_times(x, self.It)
+
+    def cross_force(self, v, f):  # v_i ×* f_i, rows
+        return _crf(v, f)
+
+    def add(self, x, y):
+        return x + y
+
+    def joint_forces(self, f):  # τ_i = S_iᵀ f_i (..., n)
+        return (self.data.Sn * torch.stack(f, 1)).sum((-2, -1)).reshape(*self.batch, self.n)
+
+    def body_inertias(self):  # I_i (B, 6, 6) each
+        return _per_body(self.I, self.B)
+
+    def joint_values(self, xs):  # (B, 1, 1) each -> (..., n)
+        return torch.cat(xs, -1).reshape(*self.batch, self.n)
+
+    # one body
+    def to_child(self, i, x, b=None):  # X_i x (+ b)
+        return torch.bmm(self.X[i], x) if b is None else torch.baddbmm(b, self.X[i], x)
+
+    def to_parent(self, i, f, f_lam):  # f_λ + X_iᵀ f
+        return torch.baddbmm(f_lam, self.Xt[i], f)
+
+    def inertia_to_parent(self, i, Ia, IA_lam):  # I^A_λ + X_iᵀ I^a X_i
+        return torch.baddbmm(IA_lam, self.Xt[i], torch.bmm(Ia, self.X[i]))
+
+    def inertia_S(self, i, IA):  # I^A S_i
+        return torch.bmm(IA, self.S[i])
+
+    def S_dot(self, i, x, base, alpha=1):  # base + α S_iᵀ x
+        return torch.baddbmm(base, self.St[i], x, alpha=alpha)
+
+    def divide(self, U, D):  # D⁻¹ U as a column and a row
+        Uf = U / D
+        return Uf, Uf.mT
+
+    def rank_one_down(self, IA, U, UD):  # I^A - U (D⁻¹ U)ᵀ
+        return torch.addcmul(IA, U, UD[1], value=-1)
+
+    def inertia_times_add(self, I, x, add):  # add + I x
+        return torch.baddbmm(add, I, x)
+
+    def axpy(self, x, UD, s):  # x + D⁻¹ U s
+        return torch.addcmul(x, UD[0], s)
+
+    def dot_down(self, UD, x, base):  # base - (D⁻¹ U)ᵀ x
+        return torch.baddbmm(base, UD[1], x, alpha=-1)
+
+    def joint_motion_at(self, i, x, s):  # x + S_i s
+        return torch.addcmul(x, self.data.Si[i], s)
 
 
-def _backward_pass(parents, Xt, f) -> list[torch.Tensor]:
-    """f_λ += X_iᵀ f_i from the leaves inwards (each body's f then holds its subtree's)."""
-    f = list(f)
-    for i in reversed(range(len(f))):
-        lam = parents[i]
-        if lam >= 0:
-            f[lam] = torch.baddbmm(f[lam], Xt[i], f[i])
-    return f
+def _mv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """M x in the component-first layout, M (3, 3, B'), x (3, B) -> (3, B) (one product and one
+    sum: the many small steps are bound by the number of operations up to batch ~1000)."""
+    return (M * x).sum(1)
 
 
-# ---------------------------------------------------------------------------------------------
-# RNEA (RBDA §5.3)
-# ---------------------------------------------------------------------------------------------
-def _rot3(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """R x in the component-first layout: R (3, 3, B'), x (3, B) -> (3, B)."""
-    return torch.addcmul(torch.addcmul(R[:, 0] * x[0], R[:, 1], x[1]), R[:, 2], x[2])
-
-
-def _rot3_t(R: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Rᵀ x in the component-first layout."""
-    return torch.addcmul(torch.addcmul(R[0] * x[0], R[1], x[1]), R[2], x[2])
+def _mtv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mᵀ x in the component-first layout."""
+    return (M * x[:, None]).sum(0)
 
 
 def _cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """a × b in the component-first layout, (3, B)."""
-    return torch.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return torch.linalg.cross(a, b, dim=0)
+
+
+def _mm3(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """X Y of 3x3 blocks in the component-first layout, (3, 3, B) or constants (3, 3, 1)."""
+    return (X.unsqueeze(2) * Y.unsqueeze(0)).sum(1)
+
+
+def _mm3_t(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
+    """X Yᵀ of 3x3 blocks in the component-first layout."""
+    return (X.unsqueeze(1) * Y.unsqueeze(0)).sum(2)
+
+
+def _skew3(p: torch.Tensor) -> torch.Tensor:
+    """[p]× (3, 3, B) of p (3, B)."""
+    z = torch.zeros_like(p[0])
+    return torch.stack([z, -p[2], p[1], p[2], z, -p[0], -p[1], p[0], z]).unflatten(0, (3, 3))
+
+
+def _plus(x, y):
+    """x + y of two halves, either of which may be None (zero)."""
+    return y if x is None else x if y is None else x + y
 
 
 def _inertia3(robot: RobotModel, data: ModelData, batch: torch.Size):
@@ -412,8 +535,195 @@ def _build_inertia3(robot: RobotModel):
     return [x.reshape(1) for x in m], [_skew(x).unsqueeze(-1) for x in h], [x.unsqueeze(-1) for x in Io]
 
 
+class _ComponentFirst:
+    """The component-first layout. Joint values are (B,) per joint; a spatial vector is a pair of
+    (3, B) halves (ω, v) or (n, f), None for a zero half, and the bodies' vectors are a list of pairs;
+    I^A = [A B; Bᵀ C] is three (3, 3, B) blocks; X_i is (R_i, [p_i]×, p_i): a revolute joint's
+    constant p as the matrix [p]× (p None), a prismatic joint's p(q) = p_tree + R_tree a q (crossed
+    explicitly; [p]× only where an inertia moves to the parent)."""
+
+    def __init__(self, algorithm: str, robot: RobotModel, data: ModelData, q: torch.Tensor, batch: torch.Size):
+        self.robot, self.data, self.batch = robot, data, batch
+        n = self.n = data.n
+        self.parents, self.prismatic = data.parents, data.prismatic
+        self.axis = data.a3  # a (3, 1)
+        self.m, self.Hx, self.Io = _inertia3(robot, data, batch)
+        qf = self._flat(q)
+        qs, sin_q, cos_q = qf.unbind(0), torch.sin(qf).unbind(0), torch.cos(qf).unbind(0)  # all joints at once
+        self.X = []
+        for i in range(n):
+            R0, R1, R2 = data.R3[i]
+            if self.prismatic[i]:  # p(q) = p_tree + R_tree a q
+                self.X.append((R0, None, torch.addcmul(data.p3[i][0], data.p3[i][1], qs[i])))
+            else:  # R = A0 + sin q A1 + (1 - cos q) A2 (Rodrigues) = R0 + sin q R1 + cos q R2
+                self.X.append((torch.addcmul(torch.addcmul(R0, sin_q[i], R1), cos_q[i], R2), data.Px3[i], None))
+
+    def _flat(self, x):
+        return x.expand(*self.batch, self.n).reshape(-1, self.n).T  # (n, B)
+
+    def joints(self, x):
+        return self._flat(x).unbind(0)
+
+    def armature(self):
+        a = self.robot.armature
+        return a.unbind(-1) if a.dim() == 1 else self._flat(a).unbind(0)
+
+    def bodies(self, x):
+        return x
+
+    def stack(self, xs):
+        return xs
+
+    def base_acceleration(self):
+        return None, -self.robot.gravity.unsqueeze(-1)  # a_0 = (0, -g), (3, 1)
+
+    # all bodies, one at a time
+    def _along_axis(self, i, s):  # S_i s as (ω, v) halves
+        sa = self.axis[i] * s
+        return (None, sa) if self.prismatic[i] else (sa, None)
+
+    def joint_motion(self, s, add=None):  # S_i s_i (+ add)
+        if add is None:
+            return [self._along_axis(i, s[i]) for i in range(self.n)]
+        return [self._add(add[i], self._along_axis(i, s[i])) for i in range(self.n)]
+
+    def cross_joint(self, v, s):  # v_i × S_i s_i; zero at a root (v ∥ S)
+        c = []
+        for i, lam in enumerate(self.parents):
+            w, u = v[i]
+            if lam < 0 or w is None:
+                c.append(None)
+                continue
+            sa = self.axis[i] * s[i]
+            c.append((None, _cross3(w, sa)) if self.prismatic[i] else (_cross3(w, sa), _cross3(u, sa)))
+        return c
+
+    def inertia_times(self, x):  # I (ω, v) = (I_o ω + h × v, m v - h × ω)
+        out = []
+        for i, (w, v) in enumerate(x):
+            m, Hx, Io = self.m[i], self.Hx[i], self.Io[i]
+            if w is None:
+                out.append((_mv(Hx, v), m * v))
+            elif v is None:
+                out.append((_mv(Io, w), -_mv(Hx, w)))
+            else:
+                out.append((_mv(Io, w) + _mv(Hx, v), m * v - _mv(Hx, w)))
+        return out
+
+    def cross_force(self, v, f):  # (ω, u) ×* (n, f) = (ω × n + u × f, ω × f)
+        out = []
+        for (w, u), (fn, ff) in zip(v, f):
+            out.append((_plus(None if w is None else _cross3(w, fn), None if u is None else _cross3(u, ff)),
+                        None if w is None else _cross3(w, ff)))
+        return out
+
+    def add(self, x, y):
+        return [self._add(a, b) for a, b in zip(x, y)]
+
+    @staticmethod
+    def _add(x, y):
+        if x is None or y is None:
+            return y if x is None else x
+        return _plus(x[0], y[0]), _plus(x[1], y[1])
+
+    def _half(self, i, x):  # the half of x that S_i picks
+        return x[1] if self.prismatic[i] else x[0]
+
+    def joint_forces(self, f):  # τ_i = S_iᵀ f_i (..., n)
+        tau = [(self.axis[i] * self._half(i, f[i])).sum(0) for i in range(self.n)]
+        return torch.stack(tau, -1).reshape(*self.batch, self.n)
+
+    def body_inertias(self):  # [I_o, [h]×, m 1]
+        eye = torch.eye(3, dtype=self.Io[0].dtype, device=self.Io[0].device).unsqueeze(-1)  # (3, 3, 1)
+        return [[self.Io[i], self.Hx[i], self.m[i] * eye] for i in range(self.n)]
+
+    def joint_values(self, xs):  # (B,) each -> (..., n)
+        return torch.stack(xs, -1).reshape(*self.batch, self.n)
+
+    # one body
+    def to_child(self, i, x, b=None):  # (ω, v) = (Rᵀ ω_λ, Rᵀ (v_λ + ω_λ × p)) (+ b), ω_λ × p = -[p]× ω_λ
+        R, Px, p = self.X[i]
+        w0, v0 = x
+        if w0 is None:
+            y = None, _mtv(R, v0)
+        else:
+            u = -_mv(Px, w0) if p is None else _cross3(w0, p)
+            y = _mtv(R, w0), _mtv(R, _plus(v0, u))
+        return y if b is None else self._add(y, b)
+
+    def to_parent(self, i, f, f_lam):  # f_λ + X_iᵀ f = f_λ + (R n + p × R f, R f)
+        R, Px, p = self.X[i]
+        fn, ff = f
+        Rf = _mv(R, ff)
+        n = _mv(R, fn) + (_mv(Px, Rf) if p is None else _cross3(p, Rf))
+        return _plus(f_lam[0], n), _plus(f_lam[1], Rf)
+
+    def inertia_to_parent(self, i, Ia, IA_lam):  # I^A_λ + X_iᵀ I^a X_i
+        R, Px, p = self.X[i]
+        return [a + b for a, b in zip(IA_lam, _inertia_to_parent(R, _skew3(p) if Px is None else Px, *Ia))]
+
+    def inertia_S(self, i, IA):  # U = I^A S_i: (B a, C a) or (A a, Bᵀ a)
+        A, Bm, C = IA
+        a = self.axis[i]
+        return (_mv(Bm, a), _mv(C, a)) if self.prismatic[i] else (_mv(A, a), _mtv(Bm, a))
+
+    def S_dot(self, i, x, base, alpha=1):  # base + α S_iᵀ x
+        h = self._half(i, x)
+        if h is None:
+            return base
+        d = (self.axis[i] * h).sum(0)
+        return base + d if alpha == 1 else base - d
+
+    def divide(self, U, D):  # D⁻¹ U
+        return U[0] / D, U[1] / D
+
+    def rank_one_down(self, IA, U, UD):  # I^A - U (D⁻¹ U)ᵀ
+        (A, Bm, C), (Ut, Ub), (Dt, Db) = IA, U, UD
+        return [torch.addcmul(A, Ut[:, None], Dt[None], value=-1), torch.addcmul(Bm, Ut[:, None], Db[None], value=-1),
+                torch.addcmul(C, Ub[:, None], Db[None], value=-1)]
+
+    def inertia_times_add(self, I, x, add):  # add + I x = add + (A ω + B v, Bᵀ ω + C v)
+        if x is None:
+            return add
+        (A, Bm, C), (w, v) = I, x
+        n, f = _plus(add[0], _mv(Bm, v)), _plus(add[1], _mv(C, v))
+        if w is not None:
+            n, f = n + _mv(A, w), f + _mtv(Bm, w)
+        return n, f
+
+    def axpy(self, x, UD, s):  # x + D⁻¹ U s
+        return tuple(h * s if y is None else torch.addcmul(y, h, s) for y, h in zip(x, UD))
+
+    def dot_down(self, UD, x, base):  # base - (D⁻¹ U)ᵀ x
+        for h, y in zip(UD, x):
+            if y is not None:
+                base = base - (h * y).sum(0)
+        return base
+
+    def joint_motion_at(self, i, x, s):  # x + S_i s
+        w, v = x
+        a = self.axis[i]
+        if self.prismatic[i]:
+            return w, a * s if v is None else torch.addcmul(v, a, s)
+        return a * s if w is None else torch.addcmul(w, a, s), v
+
+
+def _inertia_to_parent(R, Px, A, Bm, C):
+    """Xᵀ I X for I = [A Bm; Bmᵀ C] and X = [Rᵀ 0; -Rᵀ[p]× Rᵀ], as the blocks (A'', B'', C'').
+
+    With A' = R A Rᵀ etc. (rotation to the parent's axes) and P = [p]× (shift to its origin):
+    A'' = A' + P B'ᵀ + (P B'ᵀ)ᵀ - P C' P, B'' = B' + P C', C'' = C'."""
+    A1, B1, C1 = (_mm3_t(_mm3(R, x), R) for x in (A, Bm, C))
+    Q = _mm3(Px, C1)
+    PBt = _mm3_t(Px, B1)
+    return (PBt + PBt.transpose(0, 1) - _mm3(Q, Px)) + A1, B1 + Q, C1
+
+
+# ---------------------------------------------------------------------------------------------
+# RNEA (RBDA §5.3)
+# ---------------------------------------------------------------------------------------------
 def _rnea(robot: RobotModel, data: ModelData, q, qd, qdd, gravity: bool = True, armature: bool = True) -> torch.Tensor:
-    """RNEA (RBDA §5.3, Table 5.1); two layouts of the same recursion, chosen by batch size and device.
+    """RNEA (RBDA §5.3, Table 5.1) in the layout chosen by batch size and device.
 
     ``qd=None``: the arm at rest (v = 0, no velocity product terms), so with ``gravity=False`` the
     result is M(q) q̈ alone (RBDA §6.1, ``mass_matrix_times``). With mimic joints: the full tree's
@@ -426,143 +736,21 @@ def _rnea(robot: RobotModel, data: ModelData, q, qd, qdd, gravity: bool = True, 
 
 
 def _rnea_tree(robot: RobotModel, data: ModelData, q, qd, qdd, gravity: bool, armature: bool) -> torch.Tensor:
-    """The RNEA over every body, for the full tree's state (..., n_bodies)."""
+    """The RNEA over every body, for the full tree's state (..., n_bodies): two recursions outwards
+    (velocities, accelerations; one at rest), one inwards (forces), in either layout."""
     batch = _batch_shape(robot, q, qd, qdd) if qd is not None else _batch_shape(robot, q, qdd)
-    if _component_first("rnea", q.device, batch.numel()):
-        return _rnea_component_first(robot, data, q, qd, qdd, batch, gravity, armature)
-    return _rnea_6d(robot, data, q, qd, qdd, batch, gravity, armature)
-
-
-def _rnea_6d(robot: RobotModel, data: ModelData, q, qd, qdd, batch: torch.Size, gravity: bool,
-             armature: bool) -> torch.Tensor:
-    """RNEA in the 6D layout, for small batches, whose cost is the number of operations: three
-    recursions of one ``baddbmm`` per body (two at rest), the rest for all bodies at once."""
-    J = data
-    n = J.n
-    B = batch.numel()
-    q4, qdd4 = _body_first(q, batch), _body_first(qdd, batch)  # (n, B, 1, 1)
-    _, It = _spatial_inertia(robot, data, batch)  # I_iᵀ
-    X = J.motion_transforms(q4)  # (n, B, 6, 6)
-    Xs, Xt = X.unbind(0), X.mT.unbind(0)
-    base = J.a0.expand(B, 6, 1) if gravity else None
+    L = _layout("rnea", robot, data, q, batch)
+    base = L.base_acceleration() if gravity else None  # gravity as a base acceleration
     if qd is None:  # at rest: a_i = X_i a_λ + S_i q̈_i, f_i = I_i a_i
-        a = torch.stack(_forward_pass(J.parents, Xs, (J.S * qdd4).unbind(0), base))  # (n, B, 6, 1)
-        f = _rows_times(a.view(n, B, 6), It)  # (n, B, 6)
+        f = L.inertia_times(_forward(L, L.joint_motion(L.joints(qdd)), base))
     else:
-        qd4 = _body_first(qd, batch)
-        # v_i = X_i v_λ + S_i q̇_i
-        v = torch.stack(_forward_pass(J.parents, Xs, (J.S * qd4).unbind(0)))  # (n, B, 6, 1)
-        v = v.view(n, B, 6)
-        # c_i = v_i × S_i q̇_i = -q̇_i (S_i ×) v_i; a_i = X_i a_λ + S_i q̈_i + c_i from a_0 = (0, -g)
-        c = _rows_times(v, J.nSxT).view(n, B, 6, 1) * qd4
-        a = torch.stack(_forward_pass(J.parents, Xs, torch.addcmul(c, J.S, qdd4).unbind(0), base))  # (n, B, 6, 1)
-        # f_i = I_i a_i + v_i ×* I_i v_i
-        f = _rows_times(a.view(n, B, 6), It) + _crf(v, _rows_times(v, It))  # (n, B, 6)
-    # f_λ += X_iᵀ f_i; τ_i = S_iᵀ f_i
-    f = torch.stack(_backward_pass(J.parents, Xt, f.view(n, B, 6, 1).unbind(0)), 1)  # (B, n, 6, 1)
-    tau = (J.Sn * f).sum((-2, -1)).reshape(*batch, n)
-    if armature:
-        tau = torch.addcmul(tau, robot.armature, qdd)
-    return tau
-
-
-def _to_child(R, Px, p, w0, v0):
-    """(ω, v) = (Rᵀ ω_λ, Rᵀ (v_λ + ω_λ × p)) in the component-first layout, with ω_λ × p = -[p]× ω_λ
-    (p None: the constant [p]× Px) and None for a zero half."""
-    if w0 is None:
-        return None, _rot3_t(R, v0)
-    u = -_rot3(Px, w0) if p is None else _cross3(w0, p)
-    return _rot3_t(R, w0), _rot3_t(R, u if v0 is None else v0 + u)
-
-
-def _inertia_times3(m, Hx, Io, w, v):
-    """I (ω, v) = (I_o ω + h × v, m v - h × ω) in the component-first layout, None for a zero half."""
-    if w is None:
-        return _rot3(Hx, v), m * v
-    if v is None:
-        return _rot3(Io, w), -_rot3(Hx, w)
-    return _rot3(Io, w) + _rot3(Hx, v), m * v - _rot3(Hx, w)
-
-
-def _rnea_component_first(robot: RobotModel, data: ModelData, q, qd, qdd, batch: torch.Size, gravity: bool,
-                          armature: bool) -> torch.Tensor:
-    """RNEA with every spatial quantity in a component-first layout (struct of arrays): each 3-vector
-    as (3, B), each rotation as (3, 3, B), so a step is a handful of large elementwise kernels instead
-    of many tiny batched matmuls (faster than the 6D layout from about batch 1100 on, 2x at batch
-    4096 on the CPU). Cross products with a constant vector c are applied as the matrix [c]×."""
-    J = data
-    n = J.n
-    flat = lambda x: x.expand(*batch, n).reshape(-1, n).T  # (n, B)  # noqa: E731
-    qf = flat(q)
-    qs, qdds = qf.unbind(0), flat(qdd).unbind(0)
-    qds = flat(qd).unbind(0) if qd is not None else None
-    sin_q, cos_q = torch.sin(qf).unbind(0), torch.cos(qf).unbind(0)  # all joints at once
-    m, Hx, Io = _inertia3(robot, data, batch)
-    K3 = J.K3  # per joint: [a]× (3, 3, 1), [p]× (3, 3, 1), a (3, 1)
-    g0 = (-robot.gravity if gravity else torch.zeros_like(robot.gravity)).unsqueeze(-1)  # (3, 1), base acceleration
-    st, RP, force = [None] * n, [None] * n, [None] * n
-    for i in range(n):
-        Ax, Px, a = K3[i]
-        p = None  # a prismatic joint's origin moves: p(q) = p_tree + R_tree a q, crossed explicitly
-        R0, R1, R2 = J.R3[i]
-        if J.prismatic[i]:
-            R = R0
-            p = torch.addcmul(J.p3[i][0], J.p3[i][1], qs[i])
-        else:  # R = A0 + sin q A1 + (1 - cos q) A2 (Rodrigues) = R0 + sin q R1 + cos q R2
-            R = torch.addcmul(torch.addcmul(R0, sin_q[i], R1), cos_q[i], R2)
-        lam = J.parents[i]
-        acc = a * qdds[i]  # S q̈ along the axis, (3, B)
-        if qds is None:  # at rest: a = X a_λ + S q̈ (None: a zero half), f = I a
-            dw, dv = (None, _rot3_t(R, g0) if gravity else None) if lam < 0 else _to_child(R, Px, p, *st[lam])
-            if J.prismatic[i]:
-                dv = acc if dv is None else dv + acc
-            else:
-                dw = acc if dw is None else dw + acc
-            st[i], RP[i], force[i] = (dw, dv), (R, Px, p), list(_inertia_times3(m[i], Hx[i], Io[i], dw, dv))
-            continue
-        if lam < 0:  # base at rest, accelerating with -g
-            w = v = dw = None
-            dv = _rot3_t(R, g0)
-        else:
-            w0, v0, dw0, dv0 = st[lam]
-            # ω = Rᵀ ω_λ, v = Rᵀ (v_λ + ω_λ × p) with ω_λ × p = -[p]× ω_λ; likewise for accelerations
-            w = _rot3_t(R, w0)
-            v = _rot3_t(R, v0 - _rot3(Px, w0) if p is None else v0 + _cross3(w0, p))
-            dw = _rot3_t(R, dw0)
-            dv = _rot3_t(R, dv0 - _rot3(Px, dw0) if p is None else dv0 + _cross3(dw0, p))
-        sq = a * qds[i]  # S q̇ along the axis, (3, B)
-        if J.prismatic[i]:
-            v = sq if v is None else v + sq
-            if w is None:
-                w = torch.zeros_like(sq)
-                dw = torch.zeros_like(sq)
-            dv = dv + acc - qds[i] * _rot3(Ax, w)  # + ω × S q̇ = -q̇ [a]× ω
-        else:
-            w = sq if w is None else w + sq
-            dw = acc if dw is None else dw + acc - qds[i] * _rot3(Ax, w)  # + ω × S q̇ (zero at the base: ω ∥ a)
-            v = torch.zeros_like(sq) if v is None else v
-            dv = dv - qds[i] * _rot3(Ax, v)  # + v × S q̇
-        # f = I a + v ×* I v with I (ω, v) = (I_o ω + h × v, m v - h × ω)
-        hn = _rot3(Io[i], w) + _rot3(Hx[i], v)
-        hf = m[i] * v - _rot3(Hx[i], w)
-        nf = _rot3(Io[i], dw) + _rot3(Hx[i], dv) + _cross3(w, hn) + _cross3(v, hf)
-        ff = m[i] * dv - _rot3(Hx[i], dw) + _cross3(w, hf)
-        st[i], RP[i], force[i] = (w, v, dw, dv), (R, Px, p), [nf, ff]
-    tau = [None] * n
-    for i in reversed(range(n)):
-        nf, ff = force[i]
-        a = K3[i][2]
-        tau[i] = (a * (ff if J.prismatic[i] else nf)).sum(0)  # τ_i = S_iᵀ f_i
-        lam = J.parents[i]
-        if lam >= 0:  # f_λ += X_iᵀ f_i
-            R, Px, p = RP[i]
-            Rf = _rot3(R, ff)
-            force[lam][0] = force[lam][0] + _rot3(R, nf) + (_rot3(Px, Rf) if p is None else _cross3(p, Rf))
-            force[lam][1] = force[lam][1] + Rf
-    tau = torch.stack(tau, -1).reshape(*batch, n)
-    if armature:
-        tau = tau + robot.armature * qdd
-    return tau
+        qd_ = L.joints(qd)
+        v = _forward(L, L.joint_motion(qd_))  # v_i = X_i v_λ + S_i q̇_i
+        c = L.cross_joint(v, qd_)  # c_i = v_i × S_i q̇_i
+        a = _forward(L, L.joint_motion(L.joints(qdd), add=c), base)  # a_i = X_i a_λ + S_i q̈_i + c_i
+        f = L.add(L.inertia_times(a), L.cross_force(v, L.inertia_times(v)))  # f_i = I_i a_i + v_i ×* I_i v_i
+    tau = L.joint_forces(_backward(L, f))  # f_λ += X_iᵀ f_i; τ_i = S_iᵀ f_i
+    return torch.addcmul(tau, robot.armature, qdd) if armature else tau
 
 
 def inverse_dynamics(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, *,
@@ -646,19 +834,54 @@ def mass_matrix(robot: RobotModel, q: torch.Tensor, *, check: bool = True) -> to
 # ABA (RBDA §7.3)
 # ---------------------------------------------------------------------------------------------
 def _aba(robot: RobotModel, data: ModelData, q, qd, tau, check: bool = False) -> torch.Tensor:
-    """Articulated-body algorithm (RBDA §7.3, Table 7.1); two layouts of the same recursion, chosen
-    by batch size and device. ``check``: raise if a pivot D_i is not positive (see :func:`_check_pivots`).
+    """Articulated-body algorithm (RBDA §7.3, Table 7.1) in the layout chosen by batch size and
+    device. ``check``: raise if a pivot D_i is not positive (see :func:`_check_pivots`).
     With mimic joints (coupled, so no articulated-body recursion): the CRBA and a Cholesky solve."""
     if data.mimic is not None:
         return _fd_crba(robot, data, q, qd, tau, check, method="aba")
     batch = _batch_shape(robot, q, qd, tau)
-    if _component_first("aba", q.device, batch.numel()):
-        qdd, D = _aba_component_first(robot, data, q, qd, tau, batch, check)
-    else:
-        qdd, D = _aba_6d(robot, data, q, qd, tau, batch, check)
+    qdd, D = _aba_tree(robot, data, q, qd, tau, batch, check)
     if check:
         _check_pivots(robot, D, batch)
     return qdd
+
+
+def _aba_tree(robot: RobotModel, data: ModelData, q, qd, tau, batch: torch.Size, check: bool):
+    """The ABA's three passes over the tree, in either layout. Returns q̈ (..., n) and, with
+    ``check``, the pivots D_i, else None."""
+    L = _layout("aba", robot, data, q, batch)
+    n, parents = L.n, L.parents
+    qd_ = L.joints(qd)
+    # pass 1: v_i = X_i v_λ + S_i q̇_i, c_i = v_i × S_i q̇_i, p^A_i = v_i ×* I_i v_i, I^A_i = I_i
+    v = _forward(L, L.joint_motion(qd_))
+    c = L.bodies(L.cross_joint(v, qd_))
+    pA = list(L.bodies(L.cross_force(v, L.inertia_times(v))))
+    IA = L.body_inertias()
+    taus, arms = L.bodies(L.joints(tau)), L.bodies(L.armature())
+    UD, uD = [None] * n, [None] * n  # D⁻¹ U_i and D⁻¹ u_i
+    pivots = [None] * n if check else None
+    # pass 2, leaves inwards
+    for i in reversed(range(n)):
+        U = L.inertia_S(i, IA[i])  # U = I^A S
+        D = L.S_dot(i, U, arms[i])  # D = Sᵀ U (+ armature)
+        u = L.S_dot(i, pA[i], taus[i], alpha=-1)  # u = τ - Sᵀ p^A
+        UD[i], uD[i] = L.divide(U, D), u / D
+        if check:
+            pivots[i] = D
+        lam = parents[i]
+        if lam >= 0:
+            Ia = L.rank_one_down(IA[i], U, UD[i])  # I^a = I^A - U D⁻¹ Uᵀ
+            pa = L.axpy(L.inertia_times_add(Ia, c[i], pA[i]), UD[i], u)  # p^a = p^A + I^a c + U D⁻¹ u
+            IA[lam] = L.inertia_to_parent(i, Ia, IA[lam])  # I^A_λ += Xᵀ I^a X
+            pA[lam] = L.to_parent(i, pa, pA[lam])  # p^A_λ += Xᵀ p^a
+    # pass 3, base outwards, from a_0 = (0, -g) (gravity as a base acceleration)
+    a0, a, qdd = L.base_acceleration(), [None] * n, [None] * n
+    for i, lam in enumerate(parents):
+        ai = L.to_child(i, a0 if lam < 0 else a[lam], c[i])  # a' = X a_λ + c
+        qdd[i] = L.dot_down(UD[i], ai, uD[i])  # q̈ = D⁻¹ (u - Uᵀ a')
+        if data.has_children[i]:
+            a[i] = L.joint_motion_at(i, ai, qdd[i])  # a = a' + S q̈
+    return L.joint_values(qdd), pivots
 
 
 def _check_pivots(robot: RobotModel, D: list[torch.Tensor], batch: torch.Size) -> None:
@@ -689,201 +912,6 @@ def _not_positive_definite(robot: RobotModel, method: str, detail: str) -> torch
     return torch.linalg.LinAlgError(
         f"forward_dynamics (method={method!r}): the mass matrix of robot {robot.name!r} is not positive definite: "
         f"{detail}; every joint must move some mass, inertia or rotor inertia (armature) in every configuration")
-
-
-def _aba_6d(robot: RobotModel, data: ModelData, q, qd, tau, batch: torch.Size, check: bool):
-    """ABA in the 6D layout, for small batches: its three passes take one to a dozen fused
-    products per body, the rest is done for all bodies at once. Returns q̈ (..., n) and, with
-    ``check``, the pivots D_i (B, 1, 1), else None."""
-    J = data
-    n = J.n
-    B = batch.numel()
-    q4, qd4, tau4 = (_body_first(x, batch) for x in (q, qd, tau))  # (n, B, 1, 1)
-    I, It = _spatial_inertia(robot, data, batch)
-    arm = robot.armature.reshape(n, 1, 1, 1) if robot.armature.dim() == 1 else _body_first(robot.armature, batch)
-    X = J.motion_transforms(q4)  # (n, B, 6, 6)
-    Xs, Xt = X.unbind(0), X.mT.unbind(0)
-    # v_i = X_i v_λ + S_i q̇_i
-    v = torch.stack(_forward_pass(J.parents, Xs, (J.S * qd4).unbind(0))).view(n, B, 6)
-    # c_i = v_i × S_i q̇_i = -q̇_i (S_i ×) v_i; p^A_i = v_i ×* I_i v_i
-    c = (_rows_times(v, J.nSxT).view(n, B, 6, 1) * qd4).unbind(0)
-    pA = list(_crf(v, _rows_times(v, It)).view(n, B, 6, 1).unbind(0))
-    IA = _per_body(I, B)
-    S, St = J.S.expand(n, B, 6, 1).unbind(0), J.St.expand(n, B, 1, 6).unbind(0)
-    taus, arms = tau4.unbind(0), arm.unbind(0)
-    UD, uD = [None] * n, [None] * n  # D⁻¹ U_iᵀ (B, 1, 6) and D⁻¹ u_i (B, 1, 1)
-    pivots = [None] * n if check else None
-    for i in reversed(range(n)):
-        U = torch.bmm(IA[i], S[i])  # U = I^A S
-        D = torch.baddbmm(arms[i], St[i], U)  # D = Sᵀ U (+ armature)
-        if check:
-            pivots[i] = D
-        u = torch.baddbmm(taus[i], St[i], pA[i], alpha=-1)  # u = τ - Sᵀ p^A
-        Uf = U / D
-        UD[i], uD[i] = Uf.mT, u / D
-        lam = J.parents[i]
-        if lam >= 0:
-            Ia = torch.addcmul(IA[i], U, UD[i], value=-1)  # I^a = I^A - U D⁻¹ Uᵀ
-            pa = torch.addcmul(torch.baddbmm(pA[i], Ia, c[i]), Uf, u)  # p^a = p^A + I^a c + U D⁻¹ u
-            IA[lam] = torch.baddbmm(IA[lam], Xt[i], torch.bmm(Ia, Xs[i]))  # I^A_λ += Xᵀ I^a X
-            pA[lam] = torch.baddbmm(pA[lam], Xt[i], pa)  # p^A_λ += Xᵀ p^a
-    a0 = J.a0.expand(B, 6, 1)  # gravity as a base acceleration
-    a, qdd = [None] * n, [None] * n
-    for i, lam in enumerate(J.parents):
-        ai = torch.baddbmm(c[i], Xs[i], a0 if lam < 0 else a[lam])  # a' = X a_λ + c
-        qdd[i] = torch.baddbmm(uD[i], UD[i], ai, alpha=-1)  # q̈ = D⁻¹ (u - Uᵀ a')
-        if J.has_children[i]:
-            a[i] = torch.addcmul(ai, J.Si[i], qdd[i])  # a = a' + S q̈
-    return torch.cat(qdd, -1).reshape(*batch, n), pivots  # (B, 1, n) -> (..., n)
-
-
-def _mv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """M x in the component-first layout, M (3, 3, B'), x (3, B) -> (3, B) (one product and one
-    sum: the ABA's many small steps are bound by the number of operations up to batch ~1000)."""
-    return (M * x).sum(1)
-
-
-def _mtv(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Mᵀ x in the component-first layout."""
-    return (M * x[:, None]).sum(0)
-
-
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a × b in the component-first layout, (3, B)."""
-    return torch.linalg.cross(a, b, dim=0)
-
-
-def _mm3(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
-    """X Y of 3x3 blocks in the component-first layout, (3, 3, B) or constants (3, 3, 1)."""
-    return (X.unsqueeze(2) * Y.unsqueeze(0)).sum(1)
-
-
-def _mm3_t(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
-    """X Yᵀ of 3x3 blocks in the component-first layout."""
-    return (X.unsqueeze(1) * Y.unsqueeze(0)).sum(2)
-
-
-def _skew3(p: torch.Tensor) -> torch.Tensor:
-    """[p]× (3, 3, B) of p (3, B)."""
-    z = torch.zeros_like(p[0])
-    return torch.stack([z, -p[2], p[1], p[2], z, -p[0], -p[1], p[0], z]).unflatten(0, (3, 3))
-
-
-def _inertia_to_parent(R, Px, A, Bm, C):
-    """Xᵀ I X for I = [A Bm; Bmᵀ C] and X = [Rᵀ 0; -Rᵀ[p]× Rᵀ], as the blocks (A'', B'', C'').
-
-    With A' = R A Rᵀ etc. (rotation to the parent's axes) and P = [p]× (shift to its origin):
-    A'' = A' + P B'ᵀ + (P B'ᵀ)ᵀ - P C' P, B'' = B' + P C', C'' = C'."""
-    A1, B1, C1 = (_mm3_t(_mm3(R, x), R) for x in (A, Bm, C))
-    Q = _mm3(Px, C1)
-    PBt = _mm3_t(Px, B1)
-    return (PBt + PBt.transpose(0, 1) - _mm3(Q, Px)) + A1, B1 + Q, C1
-
-
-def _aba_component_first(robot: RobotModel, data: ModelData, q, qd, tau, batch: torch.Size, check: bool):
-    """ABA with every spatial quantity in the component-first layout of :func:`_rnea_component_first`:
-    motion and force vectors as two (3, B) halves, articulated inertias I^A = [A B; Bᵀ C] as
-    three (3, 3, B) blocks, X_iᵀ I^a X_i as a rotation and a shift of the blocks. Many large
-    elementwise kernels instead of tiny 6x6 batched matmuls (faster than the 6D layout from about
-    batch 500 on, 2x at batch 1024-4096 on the CPU). Returns q̈ and the pivots D_i (with ``check``)."""
-    J = data
-    n = J.n
-    flat = lambda x: x.expand(*batch, n).reshape(-1, n).T  # (n, B)
-    qf = flat(q)
-    qs, qds, taus = qf.unbind(0), flat(qd).unbind(0), flat(tau).unbind(0)
-    sin_q, cos_q = torch.sin(qf).unbind(0), torch.cos(qf).unbind(0)
-    arms = robot.armature.unbind(-1) if robot.armature.dim() == 1 else flat(robot.armature).unbind(0)
-    m, Hx, Io = _inertia3(robot, data, batch)
-    eye = torch.eye(3, dtype=qf.dtype, device=qf.device).unsqueeze(-1)  # (3, 3, 1)
-    g0 = -robot.gravity.unsqueeze(-1)  # a_0 = (0, -g), linear half (3, 1)
-    pose, vel, c, IA, pA = [None] * n, [None] * n, [None] * n, [None] * n, [None] * n
-    # pass 1: v_i = X_i v_λ + S_i q̇_i, c_i = v_i × S_i q̇_i, I^A_i = I_i, p^A_i = v_i ×* I_i v_i
-    for i, lam in enumerate(J.parents):
-        _, Px, a = J.K3[i]
-        R0, R1, R2 = J.R3[i]
-        if J.prismatic[i]:  # p(q) = p_tree + R_tree a q
-            R, Px = R0, _skew3(torch.addcmul(J.p3[i][0], J.p3[i][1], qs[i]))
-        else:  # R = R0 + sin q R1 + cos q R2 (Rodrigues)
-            R = torch.addcmul(torch.addcmul(R0, sin_q[i], R1), cos_q[i], R2)
-        sq = a * qds[i]  # S q̇ along the axis, (3, B)
-        if lam < 0:  # base at rest: v = S q̇, c = 0
-            w, v = (torch.zeros_like(sq), sq) if J.prismatic[i] else (sq, torch.zeros_like(sq))
-        else:  # ω = Rᵀ ω_λ, v = Rᵀ (v_λ + ω_λ × p) with ω_λ × p = -[p]× ω_λ
-            w0, v0 = vel[lam]
-            w, v = _mtv(R, w0), _mtv(R, v0 - _mv(Px, w0))
-            if J.prismatic[i]:
-                v = v + sq
-                c[i] = (None, _cross(w, sq))  # (0, ω × S q̇)
-            else:
-                w = w + sq
-                c[i] = (_cross(w, sq), _cross(v, sq))  # (ω × S q̇, v × S q̇)
-        # p^A = v ×* I v with I (ω, v) = (I_o ω + h × v, m v - h × ω)
-        hn = _mv(Io[i], w) + _mv(Hx[i], v)
-        hf = m[i] * v - _mv(Hx[i], w)
-        pose[i], vel[i] = (R, Px), (w, v)
-        pA[i] = [_cross(w, hn) + _cross(v, hf), _cross(w, hf)]
-        IA[i] = [Io[i], Hx[i], m[i] * eye]
-    # pass 2, leaves inwards: U = I^A S, D = Sᵀ U (+ armature), u = τ - Sᵀ p^A
-    UD, uD = [None] * n, [None] * n  # D⁻¹ U_i (two (3, B') halves) and D⁻¹ u_i (B,)
-    pivots = [None] * n if check else None
-    for i in reversed(range(n)):
-        A, Bm, C = IA[i]
-        a = J.K3[i][2]
-        if J.prismatic[i]:  # S = (0, a)
-            Ut, Ub = _mv(Bm, a), _mv(C, a)
-            D = (a * Ub).sum(0) + arms[i]
-            u = taus[i] - (a * pA[i][1]).sum(0)
-        else:  # S = (a, 0)
-            Ut, Ub = _mv(A, a), _mtv(Bm, a)
-            D = (a * Ut).sum(0) + arms[i]
-            u = taus[i] - (a * pA[i][0]).sum(0)
-        UD[i], uD[i] = (Ut / D, Ub / D), u / D
-        if check:
-            pivots[i] = D
-        lam = J.parents[i]
-        if lam >= 0:
-            # I^a = I^A - U D⁻¹ Uᵀ
-            UDt, UDb = UD[i]
-            A = torch.addcmul(A, Ut[:, None], UDt[None], value=-1)
-            Bm = torch.addcmul(Bm, Ut[:, None], UDb[None], value=-1)
-            C = torch.addcmul(C, Ub[:, None], UDb[None], value=-1)
-            # p^a = p^A + I^a c + U D⁻¹ u
-            cw, cv = c[i]
-            pn = torch.addcmul(pA[i][0] + _mv(Bm, cv), Ut, uD[i])
-            pf = torch.addcmul(pA[i][1] + _mv(C, cv), Ub, uD[i])
-            if cw is not None:
-                pn, pf = pn + _mv(A, cw), pf + _mtv(Bm, cw)
-            # I^A_λ += Xᵀ I^a X; p^A_λ += Xᵀ p^a = (R n + p × R f, R f)
-            R, Px = pose[i]
-            for k, x in enumerate(_inertia_to_parent(R, Px, A, Bm, C)):
-                IA[lam][k] = IA[lam][k] + x
-            Rf = _mv(R, pf)
-            pA[lam][0] = pA[lam][0] + _mv(R, pn) + _mv(Px, Rf)
-            pA[lam][1] = pA[lam][1] + Rf
-    # pass 3, base outwards: a' = X a_λ + c, q̈ = D⁻¹ (u - Uᵀ a'), a = a' + S q̈
-    acc, qdd = [None] * n, [None] * n
-    for i, lam in enumerate(J.parents):
-        R, Px = pose[i]
-        a = J.K3[i][2]
-        UDt, UDb = UD[i]
-        if lam < 0:  # a_0 = (0, -g), c = 0
-            dw, dv = None, _mtv(R, g0)
-            qdd[i] = uD[i] - (UDb * dv).sum(0)
-        else:
-            dw0, dv0 = acc[lam]
-            cw, cv = c[i]
-            dw, dv = _mtv(R, dw0), _mtv(R, dv0 - _mv(Px, dw0)) + cv
-            if cw is not None:
-                dw = dw + cw
-            qdd[i] = uD[i] - (UDt * dw).sum(0) - (UDb * dv).sum(0)
-        if J.has_children[i]:
-            if J.prismatic[i]:
-                dv = torch.addcmul(dv, a, qdd[i])
-                dw = torch.zeros_like(dv) if dw is None else dw
-            else:
-                dw = a * qdd[i] if dw is None else torch.addcmul(dw, a, qdd[i])
-            acc[i] = (dw, dv)
-    return torch.stack(qdd, -1).reshape(*batch, n), pivots
 
 
 def _fd_crba(robot: RobotModel, data: ModelData, q, qd, tau, check: bool = False, method: str = "crba") -> torch.Tensor:

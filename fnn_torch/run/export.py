@@ -81,6 +81,10 @@ class ExportError(ValueError):
 # ---------------------------------------------------------------------------------------------
 # The runtime: copied verbatim into controller.py (math and NumPy only; numba compiles the kernels)
 # ---------------------------------------------------------------------------------------------
+# _rnea is the recursion of fnn_torch.model.dynamics._rnea_tree in scalar loops, for numba and plain
+# Python (the library's layouts are torch). It is held to the library by construction:
+# tests/test_dynamics_export.py runs it, plain and compiled, against inverse_dynamics and
+# mass_matrix_times on random chains and trees (prismatic joints, armature) to 1e-12.
 def _rnea(nb, use_gravity, parents, prismatic, R0, R1, R2, P0, P1, axis, mass, h, Io, armature, gravity, body):
     """τ = RNEA(q, q̇, q̈) of the full tree (RBDA §5.3, Table 5.1), body-frame, angular-first.
 

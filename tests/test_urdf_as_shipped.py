@@ -28,7 +28,14 @@ from fnn_torch import dynamics as D
 from fnn_torch.model.robot import _ACTUATOR_KEYS, ActuatorFileWarning, load_robot, robot_from_urdf
 
 sys.path.insert(0, str(Path(__file__).parent))
-from urdf_gen import ErrorLog, PinTwin, floating_to_fixed, independent_joint_names, shipped_arm_urdf, write_urdf  # noqa: E402
+from urdf_gen import (  # noqa: E402
+    ErrorLog,
+    PinTwin,
+    floating_to_fixed,
+    independent_joint_names,
+    shipped_arm_urdf,
+    write_urdf,
+)
 
 T = torch.tensor
 ABS_TOL, REL_TOL = 1e-9, 1e-12

@@ -31,12 +31,20 @@ from torch.utils.tensorboard import SummaryWriter
 
 from fnn_torch.eval import report
 from fnn_torch.eval.statistics import aggregate_runs
-from fnn_torch.run.cli import run_cli, save_config_dir
+from fnn_torch.run.cli import checked_config, run_cli, save_config_dir
 from fnn_torch.run.config import ConfigError, validate_evaluate
 from fnn_torch.run.evaluate import CONFIDENCE, evaluate_run, evaluate_runs, resolve_runs
-from fnn_torch.run.rundir import RunDir, removed_if_left_empty
+from fnn_torch.run.rundir import RunDir
 
 CONF = Path(__file__).resolve().parent / "conf"
+
+
+def check(cfg: dict) -> dict:
+    """The config's keys (fnn_torch.run.config.validate_evaluate), and that it names the run(s) to evaluate."""
+    cfg = validate_evaluate(cfg)
+    if not (cfg["run_dir"] or cfg["checkpoint"] or cfg["runs"]):
+        raise ConfigError("give run_dir=<train run dir>, checkpoint=<file> or runs=<sweep dir or [dirA,dirB,...]>")
+    return cfg
 
 
 def evaluate(cfg: dict, out_dir: Path) -> dict:
@@ -71,8 +79,7 @@ def evaluate(cfg: dict, out_dir: Path) -> dict:
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 def main(cfg: DictConfig) -> dict:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    with removed_if_left_empty(out_dir):  # a refused start leaves no empty output dir behind
-        config = validate_evaluate(OmegaConf.to_container(cfg, resolve=True))
+    with checked_config(cfg, check, out_dir) as config:  # a refused start leaves no empty output dir behind
         return evaluate(config, out_dir)
 
 

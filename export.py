@@ -18,31 +18,43 @@ import json
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from fnn_torch.run.cli import run_cli
+from fnn_torch.run.cli import checked_config, run_cli
 from fnn_torch.run.export import EXPORTABLE, FORMATS, export_run
-from fnn_torch.schema import ConfigError
+from fnn_torch.schema import ConfigError, boolean, check_top_level, one_of, rule
+
+TOP_LEVEL = {
+    "run_dir": rule(lambda v: isinstance(v, str), "a train run dir", optional=True),
+    "format": one_of(FORMATS),
+    "out": rule(lambda v: isinstance(v, str) and v != "", "an export dir", optional=True),
+    "overwrite": boolean(),
+}
+SECTIONS = ("controller",)  # conf/controller/<name>.yaml (a config group) or null: only its name is read
 
 
-def export(cfg: dict) -> Path:
-    """``controller=<name>`` selects conf/controller/<name>.yaml (a config group): only its name is used."""
-    name = (cfg.get("controller") or {}).get("name")
+def check(cfg: dict) -> dict:
+    """The whole config, checked before any work (one-line ConfigError naming the key)."""
+    check_top_level(cfg, TOP_LEVEL, SECTIONS)
     if not cfg["run_dir"]:
         raise ConfigError("give run_dir=<train run dir>")
-    if cfg["format"] not in FORMATS:
-        raise ConfigError(f"config key format is {cfg['format']!r}; choose one of {', '.join(FORMATS)}")
+    name = (cfg.get("controller") or {}).get("name")
     if name is not None and name not in EXPORTABLE:
         raise ConfigError(f"controller={name} cannot be exported; choose one of {', '.join(EXPORTABLE)} "
                           "(or leave it out: the run's main controller)")
-    if not isinstance(cfg["overwrite"], bool):
-        raise ConfigError(f"config key overwrite is {cfg['overwrite']!r}; choose true or false")
+    return cfg
+
+
+def export(cfg: dict) -> Path:
+    """The checked config's controller (the run's main one where ``controller`` is null), exported."""
+    name = (cfg.get("controller") or {}).get("name")
     return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"])
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="export")
 def main(cfg: DictConfig) -> None:
-    out = export(OmegaConf.to_container(cfg, resolve=True))
+    with checked_config(cfg, check) as config:
+        out = export(config)
     m = json.loads((out / "manifest.json").read_text())
     compiled = f", compiled in {m['compile_s']:.2f} s" if "compile_s" in m else ""
     print(f"exported {m['controller']} ({m['mode']} mode, {m['dof']} joints {', '.join(m['joint_names'])}, "

@@ -28,27 +28,23 @@ from omegaconf import DictConfig, OmegaConf
 from fnn_torch.learn import identification as ident
 from fnn_torch.learn.logs import load_logs
 from fnn_torch.model.robot import load_robot
-from fnn_torch.run.cli import run_cli, save_config_dir
-from fnn_torch.run.config import build_plant, check_top_level, locked_joints, robot_dir_name, trial, validate
-from fnn_torch.run.rundir import RunDirError, removed_if_left_empty
-from fnn_torch.schema import ConfigError, at_least, rule
+from fnn_torch.run.cli import checked_config, run_cli, save_config_dir
+from fnn_torch.run.config import build_plant, locked_joints, robot_dir_name, trial, validate
+from fnn_torch.run.rundir import RunDirError
+from fnn_torch.schema import ConfigError, at_least, check_top_level, rule
 
 TOP_LEVEL = {
     "data": rule(lambda v: isinstance(v, str) and v != "", "a log file (.csv, .npz) or a directory of them"),
     "truth": rule(lambda v: isinstance(v, str) and v != "", "a built-in robot name or a URDF path", optional=True),
     "num_threads": at_least(1, optional=True),
 }
+SECTIONS = ("robot", "plant", "logs", "identify")  # train.py's robot, plant and logs; identify: ident.IdentifySettings
 OUTPUTS = ("identification.json", "report.md")
 
 
 def check(cfg: dict) -> dict:
     """The whole config, checked before any work (one-line ConfigError naming the key)."""
-    cfg = dict(cfg)
-    unknown = sorted(set(cfg) - set(TOP_LEVEL) - {"robot", "plant", "logs", "identify", "hydra"})
-    if unknown:
-        keys = ", ".join([*TOP_LEVEL, "robot", "plant", "logs", "identify"])
-        raise ConfigError(f"config key {unknown[0]} is unknown; keys: {keys}")
-    check_top_level(cfg, TOP_LEVEL)
+    check_top_level(cfg, TOP_LEVEL, SECTIONS)
     cfg = validate(cfg, sections=["robot", "plant", "logs"])  # logs: train.py's section and its order < window rule
     cfg["identify"] = ident.check_settings(cfg.get("identify"))
     if cfg["plant"]["payload"]:
@@ -206,8 +202,7 @@ def run(cfg: dict, run_dir: Path, overrides: list[str] | None = None, hydra_yaml
 @hydra.main(version_base="1.3", config_path="conf", config_name="identify")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    with removed_if_left_empty(run_dir):  # a refused start leaves no empty run dir behind
-        config = check(OmegaConf.to_container(cfg, resolve=True))
+    with checked_config(cfg, check, run_dir) as config:  # a refused start leaves no empty run dir behind
         hydra_cfg = HydraConfig.get()
         run(config, run_dir, list(hydra_cfg.overrides.task), OmegaConf.to_yaml({"hydra": hydra_cfg}))
 

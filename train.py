@@ -31,9 +31,9 @@ from torch.utils.tensorboard import SummaryWriter
 
 from fnn_torch.control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
 from fnn_torch.eval.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
-from fnn_torch.run.cli import run_cli, save_config_dir
+from fnn_torch.run.cli import checked_config, run_cli, save_config_dir
 from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, eval_timing, validate
-from fnn_torch.run.rundir import RunDir, removed_if_left_empty
+from fnn_torch.run.rundir import RunDir
 from fnn_torch.run.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
 from fnn_torch.schema import ConfigError
 from fnn_torch.sim.rollout import worth_compiling
@@ -140,8 +140,7 @@ def main(cfg: DictConfig) -> float:
     an evaluation RMSE (no tuning on the evaluation references); under task=paper_protocol, which has no
     held-out set, the evaluation RMSE of the scenario it trained on."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    with removed_if_left_empty(run_dir):  # a refused start leaves no empty run dir behind
-        config = validate(OmegaConf.to_container(cfg, resolve=True))
+    with checked_config(cfg, validate, run_dir) as config:  # a refused start leaves no empty run dir behind
         return train(config, run_dir, save_config=True)
 
 

@@ -3,7 +3,9 @@
 A section is a dataclass whose fields carry their type (checked by OmegaConf's structured merge:
 unknown keys, missing keys, wrong types) and, in ``metadata["rule"]``, what values are allowed
 (checked here). Every failure is a :class:`ConfigError` whose one-line message names the dotted
-key, the value given and what is allowed.
+key, the value given and what is allowed. A script's top-level keys are such fields in a dict,
+checked by :func:`check_top_level`; each of the four scripts checks its config with these two
+before any work (:func:`fnn_torch.run.cli.checked_config`).
 
     @dataclass
     class Adam:
@@ -23,7 +25,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 __all__ = ["ConfigError", "Rule", "rule", "positive", "at_least", "non_negative", "finite", "one_of", "seed_range",
-           "boolean", "check_section"]
+           "boolean", "check_top_level", "check_section"]
 
 
 class ConfigError(ValueError):
@@ -88,6 +90,24 @@ def boolean(default: Any = MISSING):
 
 def seed_range():
     return rule(lambda v: _int(v) and 0 <= v < 2**31, "an integer in [0, 2^31)")
+
+
+def check_top_level(cfg: dict, rules: dict, sections=()) -> None:
+    """A script's top level: no keys but those of ``rules`` and ``sections`` (and Hydra's), every key of
+    ``rules`` given and allowed.
+
+    ``rules`` maps a key to a field of this module (``positive(optional=True)``, ``rule(...)``); the
+    ``sections`` are mappings the script checks with :func:`check_section`.
+    """
+    unknown = sorted(set(cfg) - set(rules) - set(sections) - {"hydra"})
+    if unknown:
+        raise ConfigError(f"config key {unknown[0]} is unknown; keys: {', '.join([*rules, *sections])}")
+    for key, f in rules.items():
+        r = f.metadata["rule"]
+        if key not in cfg:
+            raise ConfigError(f"config key {key} is missing")
+        if not r.ok(cfg[key]):
+            raise ConfigError(f"config key {key} is {cfg[key]!r}; allowed: {r.allowed}")
 
 
 def check_section(value: Any, schema: type, key: str) -> dict:

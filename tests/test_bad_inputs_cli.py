@@ -168,6 +168,9 @@ CLI_CASES = [
     ("evaluate.py", ["run_dir=/nonexistent", "horizon=0"], "config key horizon is 0;"),
     ("evaluate.py", ["run_dir=/nonexistent", "dt=0"], "config key dt is 0;"),
     ("evaluate.py", ["run_dir=/nonexistent/run"], "/nonexistent/run"),
+    ("evaluate.py", ["+bogus=1"], "config key bogus is unknown; keys: run_dir, checkpoint, runs,"),
+    ("identify.py", ["data=/nonexistent/logs", "+bogus=1"],
+     "config key bogus is unknown; keys: data, truth, num_threads, robot, plant, logs, identify"),
 ]
 if not __import__("torch").cuda.is_available():
     CLI_CASES.append(("train.py", ["trainer=smoke", "device=cuda"], "CUDA is not available"))
@@ -201,3 +204,50 @@ def test_a_real_bug_keeps_its_traceback(tmp_path):
                       "def main():\n    raise KeyError('a bug')\n\nrun_cli(main)\n")
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=TIMEOUT)
     assert proc.returncode != 0 and "Traceback" in proc.stderr and "KeyError: 'a bug'" in proc.stderr, proc.stderr
+
+
+# export.py writes into out= (its hydra.run.dir is the working directory): no run dir to leave behind
+EXPORT_CASES = [
+    ([], "give run_dir=<train run dir>"),
+    (["run_dir=/nonexistent", "format=onnx"], "config key format is 'onnx'; allowed: one of numpy, numba"),
+    (["run_dir=/nonexistent", "overwrite=maybe"], "config key overwrite is 'maybe'; allowed: true or false"),
+    (["run_dir=/nonexistent", "controller=ctc"],
+     "controller=ctc cannot be exported; choose one of fnn, ffnn_pid, pid, fgs_pid, ffnn"),
+]
+
+
+@pytest.mark.parametrize("args, expected", EXPORT_CASES, ids=[" ".join(a) or "no run_dir" for a, _ in EXPORT_CASES])
+def test_export_cli_error_is_one_line(args, expected):
+    proc = run("export.py", *args)
+    assert proc.returncode == 1, f"exit {proc.returncode}\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {expected}"), proc.stderr
+
+
+def test_check_top_level_names_the_key_and_what_is_allowed():
+    from fnn_torch.schema import check_top_level, one_of, positive
+
+    rules = {"dt": positive(optional=True), "format": one_of(("numpy", "numba"))}
+    check_top_level({"dt": None, "format": "numba", "section": {}, "hydra": {}}, rules, ("section",))
+    for cfg, expected in [
+        ({"dt": 0, "format": "numpy"}, "config key dt is 0; allowed: a finite number > 0 or null"),
+        ({"dt": 1.0, "format": "onnx"}, "config key format is 'onnx'; allowed: one of numpy, numba"),
+        ({"dt": 1.0}, "config key format is missing"),
+        ({"dt": 1.0, "format": "numpy", "fromat": "x"}, "config key fromat is unknown; keys: dt, format, section"),
+    ]:
+        with pytest.raises(ConfigError) as info:
+            check_top_level(cfg, rules, ("section",))
+        assert str(info.value) == expected
+
+
+@pytest.mark.parametrize("script", ["train.py", "evaluate.py", "identify.py", "export.py"])
+def test_every_script_checks_its_config_through_checked_config(script):
+    """One validation path (issue 21): each script's Hydra main reads its config only through
+    fnn_torch.run.cli.checked_config and the script's check (fnn_torch.schema), before any work."""
+    import ast
+
+    tree = ast.parse((REPO / script).read_text())
+    main = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "main")
+    calls = [n.func.id for n in ast.walk(main) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)]
+    assert "checked_config" in calls, f"{script}: main() does not read its config through checked_config"
+    assert not any(isinstance(n, ast.Attribute) and n.attr == "to_container" for n in ast.walk(main)), script

@@ -5,23 +5,31 @@ its overrides, a URDF or YAML, a checkpoint, the run dir, a training that diverg
 is full or read-only) print one line on stderr and exit with status 1, with no traceback. Any
 other exception is a bug and keeps its traceback. ``HYDRA_FULL_ERROR=1`` shows the traceback of
 every error.
+
+``checked_config`` is how each of the four scripts (train.py, evaluate.py, identify.py, export.py)
+reads its config: Hydra's composition as plain data, through the script's check, before any work.
+A check is built from :mod:`fnn_torch.schema`: ``check_top_level`` for the top-level keys (a dict of
+rule fields), ``check_section`` for each section (a dataclass), then the rules across keys.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
+from typing import Callable, Iterator
 
 import yaml
+from omegaconf import OmegaConf
 
 from ..learn.logs import LogError
 from ..schema import ConfigError
 from .checkpoint import CheckpointError
 from .export import ExportError
-from .rundir import RunDirError
+from .rundir import RunDirError, removed_if_left_empty
 
-__all__ = ["USER_ERRORS", "run_cli", "one_line", "save_config_dir"]
+__all__ = ["USER_ERRORS", "run_cli", "checked_config", "one_line", "save_config_dir"]
 
 # LogError: a measured log (data=) that cannot be used; ExportError: a controller export.py cannot write;
 # FloatingPointError: a training or rollout that diverged (SimulationError is one); OSError: the disk.
@@ -85,6 +93,17 @@ def run_cli(main) -> None:
         raise SystemExit(1) from None
     finally:
         sys.stderr = stderr
+
+
+@contextlib.contextmanager
+def checked_config(cfg, check: Callable[[dict], dict], out_dir: Path | None = None) -> Iterator[dict]:
+    """``cfg`` (Hydra's DictConfig) resolved to plain data and passed through ``check``, the script's schema.
+
+    A bad key is a one-line :class:`~fnn_torch.schema.ConfigError` before any work. With ``out_dir``, an error
+    raised here or in the body leaves no empty ``out_dir`` behind (the dir Hydra made for the run).
+    """
+    with removed_if_left_empty(out_dir) if out_dir is not None else contextlib.nullcontext():
+        yield check(OmegaConf.to_container(cfg, resolve=True))
 
 
 def save_config_dir(out_dir: Path, config: dict, overrides: list[str], hydra_yaml: str) -> None:

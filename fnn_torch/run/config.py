@@ -37,6 +37,7 @@ from ..schema import (
     at_least,
     boolean,
     check_section,
+    check_top_level,
     finite,
     non_negative,
     one_of,
@@ -295,11 +296,7 @@ def validate(cfg: dict, sections=None) -> dict:
     """
     cfg = dict(upgrade_config(cfg))
     if sections is None:
-        unknown = sorted(set(cfg) - set(SECTIONS) - set(TOP_LEVEL) - {"controller", "hydra"})
-        if unknown:
-            raise ConfigError(f"config key {unknown[0]} is unknown; top-level keys: "
-                              + ", ".join([*TOP_LEVEL, "controller", *SECTIONS]))
-        check_top_level(cfg, TOP_LEVEL)
+        check_top_level(cfg, TOP_LEVEL, ["controller", *SECTIONS])
         _check_device(cfg["device"])
     names = [s for s in (sections or [*SECTIONS, "controller"])]
     for name in names:
@@ -356,10 +353,7 @@ def validate_evaluate(cfg: dict) -> dict:
     One of ``run_dir``, ``checkpoint`` or ``runs`` (several runs of one experiment, differing in seed).
     """
     cfg = dict(cfg)
-    unknown = sorted(set(cfg) - set(EVALUATE_TOP_LEVEL) - {"scenario", "hydra"})
-    if unknown:
-        raise ConfigError(f"config key {unknown[0]} is unknown; keys: {', '.join([*EVALUATE_TOP_LEVEL, 'scenario'])}")
-    check_top_level(cfg, EVALUATE_TOP_LEVEL)
+    check_top_level(cfg, EVALUATE_TOP_LEVEL, ["scenario"])
     given = [k for k in ("run_dir", "checkpoint", "runs") if cfg[k] is not None]
     if len(given) > 1:
         raise ConfigError(f"config keys {' and '.join(f'{k}={cfg[k]!r}' for k in given)} are given together; "
@@ -367,14 +361,6 @@ def validate_evaluate(cfg: dict) -> dict:
     _check_device(cfg["device"])
     cfg["scenario"] = validate_scenario(cfg.get("scenario"))
     return cfg
-
-
-def check_top_level(cfg: dict, rules: dict) -> None:
-    for key, r in rules.items():
-        if key not in cfg:
-            raise ConfigError(f"config key {key} is missing")
-        if not r.metadata["rule"].ok(cfg[key]):
-            raise ConfigError(f"config key {key} is {cfg[key]!r}; allowed: {r.metadata['rule'].allowed}")
 
 
 def _check_device(name: str) -> None:

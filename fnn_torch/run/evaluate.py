@@ -73,8 +73,6 @@ def locate(cfg: dict) -> tuple[Path, dict]:
         if "config" not in data:
             raise CheckpointError(f"checkpoint {path} carries no training config")
         return path.parent, data["config"]
-    if not cfg["run_dir"]:
-        raise ConfigError("give run_dir=<train run dir>, checkpoint=<file> or runs=<sweep dir or [dirA,dirB,...]>")
     return read_run_dir(Path(cfg["run_dir"]))
 
 

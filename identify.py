@@ -29,7 +29,8 @@ from fnn_torch.learn import identification as ident
 from fnn_torch.learn.logs import load_logs
 from fnn_torch.model.robot import load_robot
 from fnn_torch.run.cli import checked_config, run_cli, save_config_dir
-from fnn_torch.run.config import build_plant, locked_joints, robot_dir_name, trial, validate
+from fnn_torch.run.config import robot_dir_name, validate
+from fnn_torch.run.experiment import build_plant, locked_joints, trial
 from fnn_torch.run.rundir import RunDirError
 from fnn_torch.schema import ConfigError, at_least, check_top_level, rule
 

@@ -32,7 +32,8 @@ from torch.utils.tensorboard import SummaryWriter
 from fnn_torch.control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
 from fnn_torch.eval.evaluation import evaluate_scenario, finished_controllers, format_table, scenario_reference, verdict
 from fnn_torch.run.cli import checked_config, run_cli, save_config_dir
-from fnn_torch.run.config import RESUMABLE_KEYS, build_experiment, build_scenario, eval_timing, validate
+from fnn_torch.run.config import RESUMABLE_KEYS, validate
+from fnn_torch.run.experiment import build_experiment, build_scenario, eval_timing
 from fnn_torch.run.rundir import RunDir
 from fnn_torch.run.stages import Plan, hparams, log_samples, rollout_options, train_closed_loop, train_ffnn
 from fnn_torch.schema import ConfigError

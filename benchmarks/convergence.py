@@ -36,7 +36,8 @@ import torch
 from fnn_torch.control.controllers import PID, derivative_flip_limit
 from fnn_torch.control.registry import CONTROLLERS
 from fnn_torch.eval.evaluation import evaluate_scenario, scenario_applies, scenario_plant, scenario_reference
-from fnn_torch.run.config import build_experiment, build_scenario, validate
+from fnn_torch.run.config import validate
+from fnn_torch.run.experiment import build_experiment, build_scenario
 from fnn_torch.run.rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
 from fnn_torch.sim.rollout import spectral_radii
 

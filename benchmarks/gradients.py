@@ -43,7 +43,8 @@ import torch
 from fnn_torch.control.registry import build_pid, controller_spec
 from fnn_torch.learn.training import closed_loop_loss
 from fnn_torch.run import stages
-from fnn_torch.run.config import build_experiment, validate
+from fnn_torch.run.config import validate
+from fnn_torch.run.experiment import build_experiment
 from fnn_torch.run.rundir import RUN_SECTIONS, RunDir, load_controllers, read_run_dir
 from fnn_torch.run.serialization import kind_of
 from fnn_torch.schema import ConfigError

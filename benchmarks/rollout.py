@@ -38,7 +38,7 @@ import yaml
 import fnn_torch
 from fnn_torch import reference
 from fnn_torch.control.controllers import ComputedTorque
-from fnn_torch.run.config import build_plant
+from fnn_torch.run.experiment import build_plant
 from fnn_torch.sim import rollout
 
 SCENARIO, PLANT, TRAINER = (harness.conf(n) for n in ("scenario/case1_sine", "plant/torque", "trainer/default"))

@@ -19,7 +19,7 @@ from fnn_torch.control.controllers import ComputedTorque
 from fnn_torch.control.ffnn import FFNN
 from fnn_torch.control.fuzzy import FNGS
 from fnn_torch.control.proposed import FNNController
-from fnn_torch.run.config import build_plant
+from fnn_torch.run.experiment import build_plant
 from fnn_torch.sim.rollout import simulate
 
 STEPS = 40

@@ -24,7 +24,8 @@ from omegaconf import OmegaConf
 
 from fnn_torch.control.controllers import PID, ComputedTorque
 from fnn_torch.learn.logs import record_log, write_log
-from fnn_torch.run.config import build_experiment, validate
+from fnn_torch.run.config import validate
+from fnn_torch.run.experiment import build_experiment
 from fnn_torch.sim.plant import randomize_plant
 from fnn_torch.sim.reference import make_reference, time_grid
 

@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import fnn_torch  # noqa: E402
-from fnn_torch.run.config import build_plant  # noqa: E402
+from fnn_torch.run.experiment import build_plant  # noqa: E402
 from fnn_torch.run.export import export_controller, load_exported  # noqa: E402
 from fnn_torch.sim.rollout import LoopState, StepInputs, Timing, control_step  # noqa: E402
 

@@ -24,7 +24,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from fnn_torch.run.config import ConfigError, build_experiment, validate, validate_evaluate
+from fnn_torch.run.config import ConfigError, validate, validate_evaluate
+from fnn_torch.run.experiment import build_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"

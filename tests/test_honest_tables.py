@@ -163,7 +163,8 @@ def test_locking_works_from_the_command_line(override):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from fnn_torch.run.config import build_experiment, validate
+    from fnn_torch.run.config import validate
+    from fnn_torch.run.experiment import build_experiment
 
     conf = Path(__file__).resolve().parents[1] / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):

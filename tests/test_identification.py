@@ -360,7 +360,8 @@ def test_train_build_experiment_accepts_the_identified_model(identified, arm_dir
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from fnn_torch.run.config import build_experiment, validate
+    from fnn_torch.run.config import validate
+    from fnn_torch.run.experiment import build_experiment
 
     urdf = ident.write_identified(identified["torque"].robot, tmp_path, arm_dir / "arm.urdf", stem="arm")
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):

@@ -122,8 +122,13 @@ def test_flat_path_of_0_1_still_imports_every_public_name(old):
         assert not deprecations and module is importlib.import_module(PUBLIC_ALIASES[old])
     else:
         assert len(deprecations) == 1, [str(w.message) for w in caught]
-        new = str(deprecations[0].message).split(" has moved to ")[1].split(";")[0]
-        assert _layer(new) is not None and module is importlib.import_module(new)
+        homes = str(deprecations[0].message).split(" has moved to ")[1].split(";")[0].split(" and ")
+        assert all(_layer(new) is not None for new in homes)
+        if len(homes) == 1:
+            assert module is importlib.import_module(homes[0])
+        else:  # a module split in two: every name is the object of one of its homes
+            for n in FLAT_API[old]:
+                assert any(getattr(importlib.import_module(h), n, None) is getattr(module, n) for h in homes), n
         assert Path(deprecations[0].filename).name == Path(__file__).name  # points at the importing line
     missing = [n for n in FLAT_API[old] if not hasattr(module, n)]
     assert not missing, f"fnn_torch.{old} lost {missing}"

@@ -40,7 +40,8 @@ from fnn_torch.learn.logs import (
 )
 from fnn_torch.learn.training import fit_ffnn
 from fnn_torch.run.checkpoint import load_checkpoint
-from fnn_torch.run.config import ConfigError, build_experiment, validate
+from fnn_torch.run.config import ConfigError, validate
+from fnn_torch.run.experiment import build_experiment
 from fnn_torch.run.stages import _model_samples, log_samples
 from fnn_torch.sim.reference import make_reference, time_grid
 

@@ -189,7 +189,8 @@ def test_zero_fngs_epochs_writes_the_untrained_fngs(tmp_path):
     data = torch.load(run_dir / "checkpoints" / "fngs.pt", weights_only=True)
     assert data["train_state"]["epoch"] == 0 and data["metrics"] == {}
     from fnn_torch.control.registry import CONTROLLERS
-    from fnn_torch.run.config import build_experiment, validate
+    from fnn_torch.run.config import validate
+    from fnn_torch.run.experiment import build_experiment
 
     exp = build_experiment(validate(data["config"]))
     _, untrained = CONTROLLERS["fnn"].build(data["config"]["controller"], exp.nominal, exp.plant, exp.timing, None)

@@ -34,15 +34,8 @@ from fnn_torch.control.fuzzy_pid import FuzzyGainPID
 from fnn_torch.control.registry import build_ffnn, compared_controllers
 from fnn_torch.eval.evaluation import evaluate_scenario, scenario_reference
 from fnn_torch.model.robot import load_robot
-from fnn_torch.run.config import (
-    MOVED_KEYS,
-    ConfigError,
-    build_experiment,
-    build_scenario,
-    eval_timing,
-    upgrade_config,
-    validate,
-)
+from fnn_torch.run.config import MOVED_KEYS, ConfigError, upgrade_config, validate
+from fnn_torch.run.experiment import build_experiment, build_scenario, eval_timing
 from fnn_torch.run.rundir import RunDir, read_run_dir, run_experiment
 from fnn_torch.sim.plant import Plant
 from fnn_torch.sim.reference import Reference, sine, time_grid

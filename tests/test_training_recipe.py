@@ -17,7 +17,8 @@ from fnn_torch.control.registry import build_ffnn, compared_controllers
 from fnn_torch.eval.evaluation import scenario_reference
 from fnn_torch.learn.training import ClosedLoopTrainer, closed_loop_loss, learning_rate, reference_size
 from fnn_torch.run.checkpoint import load_checkpoint
-from fnn_torch.run.config import build_experiment, build_scenario, validate
+from fnn_torch.run.config import validate
+from fnn_torch.run.experiment import build_experiment, build_scenario
 from fnn_torch.run.serialization import controller_from_dict
 from fnn_torch.run.stages import VALIDATION_SEED, Plan, _training_set, rollout_options, validation_set
 from fnn_torch.sim.rollout import Trajectory

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import torch
 
 from ..sim.plant import Plant
-from ..sim.reference import Reference, make_reference, time_grid
+from ..sim.reference import Reference, make_reference, reference_parameters, time_grid
 
 __all__ = ["Scenario", "HOMES", "home_pose", "check_limits", "scenario_reference", "scenario_plant",
-           "scenario_applies"]
+           "scenario_applies", "section_reference", "about_home"]
 
 HOMES = ("zero", "mid_range")
 
@@ -68,17 +68,30 @@ def check_limits(reference: Reference, robot, what: str) -> None:
                                  f"{words} {lim:.4g}{unit} (URDF); use a smaller amplitude or home: mid_range")
 
 
+def section_reference(section: dict, t: torch.Tensor, dof: int, batch: int = 1, seed: int | None = None) -> Reference:
+    """The reference of a ``{"kind": ..., **params}`` section on the grid ``t``; a random generator gets ``seed``."""
+    params = dict(section)
+    kind = params.pop("kind")
+    if seed is not None and "seed" in reference_parameters(kind):
+        params["seed"] = seed
+    return make_reference(kind, t, batch=batch, dof=dof, **params)
+
+
+def about_home(ref: Reference, robot, home: str) -> Reference:
+    """``ref`` moved to the ``home`` pose of ``robot`` (:func:`home_pose`; "zero" leaves it as it is)."""
+    if home == "zero":
+        return ref
+    return Reference(ref.t, ref.q + home_pose(robot, home).to(ref.q), ref.qd, ref.qdd)
+
+
 def scenario_reference(scenario: Scenario, dof: int, control_dt: float, dtype=torch.float64, device="cpu",
                        batch: int = 1, robot=None) -> Reference:
     """The scenario's reference on its time grid; with ``robot``, about its home pose and checked against its limits."""
-    params = dict(scenario.reference)
-    kind = params.pop("kind")
     t = time_grid(scenario.horizon, control_dt, dtype=dtype, device=device)
-    ref = make_reference(kind, t, batch=batch, dof=dof, **params)
+    ref = section_reference(scenario.reference, t, dof, batch=batch)
     if robot is None:
         return ref
-    if scenario.home != "zero":
-        ref = Reference(ref.t, ref.q + home_pose(robot, scenario.home).to(ref.q), ref.qd, ref.qdd)
+    ref = about_home(ref, robot, scenario.home)
     check_limits(ref, robot, f"scenario {scenario.name}")
     return ref
 

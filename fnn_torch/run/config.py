@@ -1,10 +1,9 @@
-"""The config schema and the experiment it describes: plain config dict → validated → library objects.
+"""The config schema and its validation: plain config dict → validated config dict.
 
-Only ``train.py`` and ``evaluate.py`` see a ``DictConfig``; they pass ``OmegaConf.to_container``
-output here. :func:`validate` checks the whole resolved config against the dataclasses below
-(types, ranges and the relations between keys) before any work; :func:`build_experiment` then
-turns it into the arm, the true plant, the controllers' nominal model and the scenario, the one
-setup both entry scripts share. Every error is a one-line :class:`ConfigError` naming the key.
+Only the scripts see a ``DictConfig``; they pass ``OmegaConf.to_container`` output here.
+:func:`validate` checks the whole resolved config against the dataclasses below (types, ranges and
+the relations between keys) before any work; :func:`~fnn_torch.run.experiment.build_experiment` then
+turns it into library objects. Every error is a one-line :class:`ConfigError` naming the key.
 """
 
 from __future__ import annotations
@@ -18,20 +17,16 @@ import torch
 from omegaconf import OmegaConf
 
 from ..control.registry import (
-    BASELINES,
-    CONTROLLERS,
     CTCSection,
     FGSPIDSection,
     MRGSSection,
     PIDSection,
     controller_spec,
 )
-from ..eval.task import HOMES, Scenario, check_limits, home_pose, scenario_applies, scenario_reference
+from ..eval.task import HOMES
 from ..learn.logs import LogSettings
 from ..learn.training import LOSSES, LR_SCHEDULES
-from ..model.actuators import ServoLoop
 from ..model.friction import FRICTION_MODELS
-from ..model.robot import RobotModel, load_robot
 from ..schema import (
     ConfigError,
     at_least,
@@ -45,16 +40,13 @@ from ..schema import (
     rule,
     seed_range,
 )
-from ..sim.disturbance import DISTURBANCES, Disturbance
+from ..sim.disturbance import DISTURBANCES
 from ..sim.integrators import INTEGRATORS
-from ..sim.plant import Plant, PlantRandomization, make_plant
-from ..sim.reference import REFERENCES, Reference, make_reference, reference_parameters, time_grid
+from ..sim.reference import REFERENCES
 from ..sim.rollout import COMPILE_MODES
-from ..sim.timing import Timing
 
-__all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "build_experiment", "Experiment",
-           "build_scenario", "RESUMABLE_KEYS", "DTYPES", "validate_evaluate", "locked_joints", "trial",
-           "check_top_level", "upgrade_config", "MOVED_KEYS", "loop_timing", "eval_timing"]
+__all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "RESUMABLE_KEYS", "DTYPES",
+           "validate_evaluate", "check_top_level", "upgrade_config", "MOVED_KEYS"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -374,142 +366,3 @@ def dtype_of(name: str) -> torch.dtype:
     if name not in DTYPES:
         raise ConfigError(f"config key dtype is {name!r}; choose float32 or float64")
     return DTYPES[name]
-
-
-# -- the experiment -------------------------------------------------------------------------------
-@dataclass
-class Experiment:
-    """What a config describes: the true plant, the controllers' nominal model, the timing.
-
-    ``timing`` is the training loop's (``timing.train``; None for a config without the section, e.g.
-    identify.py's); its ``control_dt`` is the period every controller is built with. The evaluation's is
-    :func:`eval_timing`.
-    """
-
-    config: dict
-    dtype: torch.dtype
-    device: torch.device
-    robot: RobotModel  # the full arm as loaded
-    locked: dict[str, float]  # joints welded at a position
-    plant: Plant  # the true plant (payload, locked joints)
-    nominal: RobotModel  # what the controllers know: the locked arm, no payload
-    timing: Timing | None  # the training loop's timing (timing.train)
-
-    @property
-    def dof(self) -> int:
-        return self.nominal.dof
-
-    @property
-    def control_dt(self) -> float | None:
-        """s, the control period of every controller and reference (``timing.control_dt``)."""
-        return None if self.timing is None else self.timing.control_dt
-
-    def build_controller(self, name: str, section: dict, ffnn=None):
-        """(controller, its trained part or None) of registry entry ``name``, at the period of ``timing``."""
-        return CONTROLLERS[name].build(section, self.nominal, self.plant, self.timing, ffnn)
-
-
-def loop_timing(section: dict) -> Timing:
-    """The :class:`~fnn_torch.sim.timing.Timing` of a validated ``timing.train`` or ``timing.eval`` section."""
-    return Timing(section["dt"], section["control_dt"], section["integrator"])
-
-
-def eval_timing(config: dict, dt: float | None = None, integrator: str | None = None) -> Timing:
-    """The evaluation's Timing (``timing.eval``), with evaluate.py's ``dt=`` / ``integrator=`` where given."""
-    timing = loop_timing(config["timing"]["eval"])
-    changes = {k: v for k, v in (("dt", dt), ("integrator", integrator)) if v is not None}
-    return trial("config key dt", lambda: timing.replace(**changes)) if changes else timing
-
-
-def locked_joints(section: dict, robot: RobotModel) -> dict[str, float]:
-    names = list(robot.joint_names)
-    for key in ("locked", "active"):
-        unknown = [j for j in (section[key] or []) if j not in names]
-        if unknown:
-            raise ConfigError(f"config key robot.{key} names unknown joint(s) {unknown}; joints of "
-                              f"{robot.name}: {names}")
-    locked = {str(k): float(v) for k, v in (section["locked"] or {}).items()}
-    if section["active"] is not None:
-        for j in names:
-            if j not in section["active"]:
-                locked.setdefault(j, float(section["locked_at"]))
-    if len(locked) >= len(names):
-        raise ConfigError(f"config keys robot.locked/robot.active lock every joint of {robot.name}; leave one free")
-    return locked
-
-
-def build_plant(section: dict, robot: RobotModel, locked: dict[str, float]) -> Plant:
-    s = dict(section)
-    dist = s.pop("disturbance")
-    disturbance = Disturbance(dist["kind"], dict(dist.get("params") or {})) if dist else None
-    return make_plant(robot, payload=s.pop("payload"), locked=locked, servo=ServoLoop(**s.pop("servo")),
-                      disturbance=disturbance, friction=tuple(s.pop("friction")), **s)
-
-
-def build_randomization(section: dict) -> PlantRandomization:
-    return PlantRandomization(**{k: tuple(float(x) for x in v) for k, v in section.items()})
-
-
-def build_scenario(section: dict) -> Scenario:
-    return Scenario(**{k: v for k, v in section.items() if k != "grid"})
-
-
-def trial(what: str, fn):
-    """Run ``fn`` now, so a bad value fails here in one line instead of after minutes of training."""
-    try:
-        return fn()
-    except ConfigError:
-        raise
-    except (ValueError, FileNotFoundError) as exc:
-        raise ConfigError(f"{what}: {exc}") from None
-
-
-def build_experiment(config: dict) -> Experiment:
-    """The arm, the true plant and the nominal model from a validated config; tries every part once.
-
-    Reference generators and controllers are built once here with the config's parameters, so
-    that a bad parameter fails before any file is written.
-    """
-    dtype, device = dtype_of(config["dtype"]), torch.device(config["device"])
-    robot = trial(f"robot {config['robot']['name']!r}",
-                   lambda: load_robot(config["robot"]["name"], dtype=dtype, device=device))
-    locked = locked_joints(config["robot"], robot)
-    plant = trial("config section plant", lambda: build_plant(config["plant"], robot, locked))
-    nominal = robot.lock_joints(locked) if locked else robot
-    timing = loop_timing(config["timing"]["train"]) if "timing" in config else None
-    control_dt = None if timing is None else timing.control_dt
-    exp = Experiment(config, dtype, device, robot, locked, plant, nominal, timing)
-    for name in BASELINES:
-        trial(f"config section baselines.{name}", lambda: exp.build_controller(name, config["baselines"][name]))
-    if "task" in config:
-        task = config["task"]
-        for key, horizon, batch in (("reference", task["horizon"], task["batch"]), ("ffnn_reference", 1.0, 1)):
-            ref = trial(f"config key task.{key}", lambda: reference(task[key], horizon, control_dt, exp, batch=batch,
-                                                                      seed=config.get("seed"), home=task["home"]))
-            try:
-                check_limits(ref, exp.nominal, f"config key task.{key} (task.home: {task['home']})")
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
-        trial("config section task.randomization", lambda: build_randomization(task["randomization"]))
-    if "scenario" in config:
-        scenario = trial("config section scenario", lambda: build_scenario(config["scenario"]))
-        if not scenario_applies(scenario.robot, robot.name):
-            raise ConfigError(f"scenario {scenario.name} is defined for robot {scenario.robot}, not {robot.name!r}; "
-                              "choose a scenario for any arm (e.g. scenario=arm_sine) or override scenario.robot=null")
-        trial(f"config key scenario.reference ({scenario.name})",
-               lambda: scenario_reference(scenario, exp.dof, control_dt, dtype, device, robot=exp.nominal))
-    return exp
-
-
-def reference(section: dict, horizon: float, dt: float, exp: Experiment, batch: int, seed: int | None = None,
-              home: str = "zero"):
-    """A reference from a ``{kind, **params}`` section on the time grid ``0:dt:horizon``, about the ``home`` pose."""
-    params = dict(section)
-    kind = params.pop("kind")
-    if seed is not None and "seed" in reference_parameters(kind):  # a random generator
-        params["seed"] = seed
-    t = time_grid(horizon, dt, dtype=exp.dtype, device=exp.device)
-    ref = make_reference(kind, t, batch=batch, dof=exp.dof, **params)
-    if home == "zero":
-        return ref
-    return Reference(ref.t, ref.q + home_pose(exp.nominal, home).to(ref.q), ref.qd, ref.qdd)

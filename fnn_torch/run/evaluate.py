@@ -23,7 +23,8 @@ from ..eval.task import scenario_applies, scenario_reference
 from ..schema import ConfigError
 from ..sim.rollout import simulate
 from .checkpoint import CheckpointError, load_checkpoint
-from .config import Experiment, build_scenario, eval_timing, validate, validate_scenario
+from .config import validate, validate_scenario
+from .experiment import Experiment, build_scenario, eval_timing
 from .rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
 
 __all__ = ["Run", "resolve_runs", "evaluate_run", "evaluate_runs", "CONFIDENCE", "SEED_FREE_KEYS"]

@@ -25,7 +25,8 @@ from omegaconf import OmegaConf
 from ..control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
 from ..schema import ConfigError
 from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
-from .config import build_experiment, upgrade_config
+from .config import upgrade_config
+from .experiment import build_experiment
 from .serialization import controller_to_dict
 
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",

@@ -24,7 +24,7 @@ from ..learn.logs import LogError, load_logs, samples
 from ..learn.training import ClosedLoopTrainer, ffnn_targets, fit_ffnn
 from ..sim.plant import randomize_plant
 from ..sim.rollout import simulate
-from .config import Experiment, build_randomization, build_scenario, reference
+from .experiment import Experiment, build_randomization, build_scenario, reference
 from .rundir import STAGES, RunDir
 from .serialization import kind_of
 

@@ -173,7 +173,7 @@ RUN_SECTIONS = ("robot", "plant", "controller", "baselines", "trainer", "timing"
 
 
 def run_experiment(train_cfg: dict, dtype: str, device: str):
-    """The run's config.Experiment from its config validated on :data:`RUN_SECTIONS`, on ``dtype`` and ``device``."""
+    """The run's Experiment from its config validated on :data:`RUN_SECTIONS`, on ``dtype`` and ``device``."""
     return build_experiment({**{k: train_cfg[k] for k in RUN_SECTIONS}, "dtype": dtype, "device": device})
 
 
@@ -187,7 +187,7 @@ def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
 
 
 def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:
-    """Every controller of the comparison, rebuilt from a run's checkpoints and its ``exp`` (config.Experiment).
+    """Every controller of the comparison, rebuilt from a run's checkpoints and its ``exp`` (experiment.Experiment).
 
     With ``require_main`` a run whose main controller (or its FF-NN) was never saved is an error;
     without, that controller is left out and the baselines the run did save are returned.

@@ -136,8 +136,8 @@ def test_flat_path_of_0_1_still_imports_every_public_name(old):
 
 
 # -- a controller is complete in its registry entry -----------------------------------------------------------
-NAMED_NOWHERE_ELSE = ("train.py", "fnn_torch/run/stages.py", "fnn_torch/run/rundir.py",
-                      "fnn_torch/run/serialization.py", "fnn_torch/run/export.py", "fnn_torch/eval/claims.py")
+NAMED_NOWHERE_ELSE = ("train.py", "evaluate.py", *sorted(str(p.relative_to(PKG.parent)) for p in PKG.rglob("*.py")
+                                                    if p.name != "registry.py"))
 
 
 def _string_constants(source: str) -> set[str]:

@@ -20,6 +20,7 @@ import math
 
 import torch
 
+from ..control.registry import role
 from ..sim.plant import Plant, randomize_plant
 from ..sim.reference import Reference
 from ..sim.rollout import SimulationError, Trajectory, resolve_timing, simulate
@@ -443,11 +444,12 @@ def verdict(result: dict) -> str:
     mean = mean_rmse(tracking)
     best = min(mean, key=mean.get)
     sentence = f"Lowest mean RMSE: **{best}** ({mean[best]:.3g} rad)."
-    if "fnn" in mean and "pid" in mean and mean["fnn"] > 0:
-        ratio = mean["pid"] / mean["fnn"]
+    proposed, pid = role("proposed"), role("tuned PID")
+    if proposed in mean and pid in mean and mean[proposed] > 0:
+        ratio = mean[pid] / mean[proposed]
         sentence += (f" Tuned PID / proposed mean RMSE = {ratio:.2f}: the proposed controller is "
                      + ("better." if ratio > 1 else "worse here (the PID wins)."))
-    elif "fnn" in finished and "fnn" not in tracking:
+    elif proposed in finished and proposed not in tracking:
         sentence += " The proposed controller lost the reference."
     return sentence + limit + _versus_optimal(result, tracking)
 

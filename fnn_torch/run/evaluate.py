@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
+from ..control.registry import role
 from ..eval import figures
 from ..eval.evaluation import GRID_AXES, evaluate_scenario, robustness_grid
 from ..eval.task import scenario_applies, scenario_reference
@@ -215,14 +216,15 @@ def _scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, wr
         writer.add_figure(f"{scenario.name}/{name}", fig, 0)
     figures.plot_comparison(trajs, path=fig_dir / f"{scenario.name}_comparison.png", title=scenario.name,
                             response=scenario.step)
-    if "fnn" in trajs and "Kp" in trajs["fnn"].info:
-        figures.plot_gains(trajs["fnn"], path=fig_dir / f"{scenario.name}_fnn_gains.png")
-    if scenario.payload and "fnn" in trajs:  # FN output with and without the payload (Fig. 12)
+    proposed = role("proposed")
+    if proposed in trajs and "Kp" in trajs[proposed].info:
+        figures.plot_gains(trajs[proposed], path=fig_dir / f"{scenario.name}_{proposed}_gains.png")
+    if scenario.payload and proposed in trajs:  # FN output with and without the payload (Fig. 12)
         ref = scenario_reference(scenario, plant.dof, rollout["timing"].control_dt, plant.robot.dtype,
                                  plant.robot.device, robot=plant.robot)
         with torch.no_grad():
-            free = simulate(plant, controllers["fnn"], ref, **rollout)
-        figures.plot_fn_output({"without payload": free, f"{scenario.payload:g} kg payload": trajs["fnn"]},
+            free = simulate(plant, controllers[proposed], ref, **rollout)
+        figures.plot_fn_output({"without payload": free, f"{scenario.payload:g} kg payload": trajs[proposed]},
                                path=fig_dir / f"{scenario.name}_fn_output.png")
 
 

@@ -25,7 +25,12 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 __all__ = ["ConfigError", "Rule", "rule", "positive", "at_least", "non_negative", "finite", "one_of", "seed_range",
-           "boolean", "check_top_level", "check_section"]
+           "boolean", "check_top_level", "check_section", "first_line"]
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type's name when it has none): one-line errors quote it."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 class ConfigError(ValueError):

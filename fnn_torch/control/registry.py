@@ -23,7 +23,7 @@ from torch import nn
 
 from ..model import dynamics
 from ..model.robot import RobotModel
-from ..schema import ConfigError, at_least, boolean, non_negative, one_of, positive, rule
+from ..schema import ConfigError, at_least, boolean, first_line, non_negative, one_of, positive, rule
 from ..sim.plant import Plant
 from ..sim.timing import Timing
 from .controllers import ComputedTorque, ModelReferencedGS, TorqueToServo, TunablePID, derivative_flip_limit
@@ -307,8 +307,7 @@ def _rebuild_pid(args: dict, state: dict) -> TunablePID:
                           integral_limit=args.get("integral_limit", math.inf), output_limit=args.get("output_limit"),
                           kd_max=args.get("kd_max"))
     except (TypeError, ValueError, RuntimeError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ValueError(f"pid model_args {args} are invalid: {first}") from exc
+        raise ValueError(f"pid model_args {args} are invalid: {first_line(exc)}") from exc
 
 
 _LIMITS = {"integral_limit": ("number",), "output_limit": ("number", "None")}

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from ..schema import first_line
+
 __all__ = ["FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "load_controller", "remove_orphans",
            "check_fingerprint", "CheckpointError", "library_versions"]
 
@@ -147,7 +149,7 @@ def _os_error(exc: BaseException) -> OSError | None:
 def _reason(exc: OSError) -> str:
     if exc.errno is not None:
         return os.strerror(exc.errno).lower()
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return first_line(exc)
 
 
 def _advice(exc: OSError) -> str:

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from ..control.registry import PARTS
+from ..schema import first_line
 
 __all__ = ["CONTROLLER_KINDS", "kind_of", "MODEL_ARGS", "controller_to_dict", "controller_from_dict"]
 
@@ -106,7 +107,7 @@ def _from_dict(data, kind: str | None, dof: int | None) -> nn.Module:
     try:
         module.load_state_dict(state)
     except RuntimeError as exc:  # e.g. a dtype that cannot be copied into float64
-        raise ValueError(f"{got} state_dict cannot be loaded: {_first_line(exc)}") from exc
+        raise ValueError(f"{got} state_dict cannot be loaded: {first_line(exc)}") from exc
     return module
 
 
@@ -145,10 +146,6 @@ def _check_state_dict(kind: str, state) -> dict:
     return state
 
 
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-
-
 def _build(kind: str, args: dict, state: dict) -> nn.Module:
     """Construct the ``kind`` from its model_args (gains are placeholders: the state dict overwrites them)."""
     part = PARTS[kind]
@@ -157,4 +154,4 @@ def _build(kind: str, args: dict, state: dict) -> nn.Module:
     try:
         return part.cls(**args)
     except (TypeError, ValueError, RuntimeError) as exc:  # a value the constructor refuses
-        raise ValueError(f"{kind} model_args {args} are invalid: {_first_line(exc)}") from exc
+        raise ValueError(f"{kind} model_args {args} are invalid: {first_line(exc)}") from exc

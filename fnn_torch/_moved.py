@@ -15,9 +15,11 @@ import types
 import warnings
 
 
-def _internal(frame) -> bool:
-    name = frame.f_code.co_filename
-    return "importlib" in name and "_bootstrap" in name
+def _external(frame):
+    """``frame`` or the first frame above it outside importlib's frozen bootstrap (which warnings.warn skips)."""
+    while frame is not None and "importlib" in frame.f_code.co_filename and "_bootstrap" in frame.f_code.co_filename:
+        frame = frame.f_back
+    return frame
 
 
 def _merged(old: str, modules: list) -> types.ModuleType:
@@ -42,13 +44,9 @@ def moved(old: str, new: str, *more: str) -> None:
         module = _merged(old, [module, *map(importlib.import_module, more)])
     # stacklevel 3 is the frame above the old module's, counting as warnings.warn does (importlib's frozen
     # bootstrap frames skipped); step past importlib.import_module too, to the line that asked for the old path
-    level, frame = 3, sys._getframe(2)
-    while frame is not None and _internal(frame):
-        frame = frame.f_back
+    level, frame = 3, _external(sys._getframe(2))
     while frame is not None and frame.f_code.co_filename.endswith(("importlib/__init__.py", "importlib\\__init__.py")):
-        level, frame = level + 1, frame.f_back
-        while frame is not None and _internal(frame):
-            frame = frame.f_back
+        level, frame = level + 1, _external(frame.f_back)
     warnings.warn(f"{old} has moved to {' and '.join((new, *more))}; import it from there (the old path goes in "
                   "the next release)",
                   DeprecationWarning, stacklevel=level)

@@ -351,8 +351,8 @@ class ControllerSpec:
 
     @property
     def is_pid_baseline(self) -> bool:
-        """It is itself a tuned baseline (its trained part is that baseline): the run tunes no separate copy."""
-        return self.tuned is not None
+        """Its trained part is the tuned PID baseline itself (pid.pt), as in 0.1; train.py now asks ``tuned``."""
+        return self.checkpoint == "pid"
 
     @property
     def exportable(self) -> bool:

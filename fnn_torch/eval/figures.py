@@ -30,6 +30,15 @@ def save_figure(fig, path: str | Path | None) -> None:
         fig.savefig(path, dpi=110, bbox_inches="tight")
 
 
+def _finish(fig, path: str | Path | None, title: str = ""):
+    """The figure titled (when ``title``), laid out, saved to ``path`` (when given) and returned."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return fig
+
+
 def _grid(fngs: FNGS, joint: int, span: float, points: int):
     sp, sv = (float(s) for s in fngs.scales[joint])
     ep = torch.linspace(-span * sp, span * sp, points, dtype=torch.float64)
@@ -67,10 +76,7 @@ def plot_membership_functions(fngs: FNGS, joint: int = 0, before: FNGS | None = 
             ax.set_xlabel(name)
     axes[0].set_ylabel("membership")
     axes[1].legend(fontsize=7)
-    fig.suptitle(f"FN-GS membership functions, joint {joint}")
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path, f"FN-GS membership functions, joint {joint}")
 
 
 @torch.no_grad()
@@ -105,10 +111,7 @@ def plot_gain_maps(fngs: FNGS, joint: int = 0, span: float = 3.0, points: int = 
         ax.set_title(f"{name}(e_p, e_v)")
         ax.set_xlabel("e_p [rad]")
     axes[0].set_ylabel("e_v [rad/s]")
-    fig.suptitle(f"FN-GS scheduled gains, joint {joint}")
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path, f"FN-GS scheduled gains, joint {joint}")
 
 
 @torch.no_grad()
@@ -126,11 +129,7 @@ def plot_trajectory(traj, element: int = 0, path: str | Path | None = None, titl
     axes[0, 0].set_ylabel("q [rad]")
     axes[1, 0].set_ylabel("e [rad]")
     axes[0, 0].legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path, title)
 
 
 @torch.no_grad()
@@ -152,11 +151,7 @@ def plot_comparison(trajs: dict, element: int = 0, path: str | Path | None = Non
         ax.set_xlabel("t [s]")
         ax.set_ylabel("q [rad]" if response else "e [rad]")
     axes[0, -1].legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path, title)
 
 
 @torch.no_grad()
@@ -172,9 +167,7 @@ def plot_gains(traj, element: int = 0, path: str | Path | None = None):
         ax.set_title(f"{key}(t)")
         ax.set_xlabel("t [s]")
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path)
 
 
 @torch.no_grad()
@@ -190,9 +183,7 @@ def plot_fn_output(trajs: dict, element: int = 0, path: str | Path | None = None
         axes[0, j].set_title(f"u_FN, joint {j}")
         axes[0, j].set_xlabel("t [s]")
     axes[0, -1].legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path)
-    return fig
+    return _finish(fig, path)
 
 
 def plot_robustness(grid: dict, axes: dict, path: str | Path | None = None):

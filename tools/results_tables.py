@@ -247,16 +247,19 @@ TRAINING_GRADIENTS = RESULTS / "simulation" / "training_gradients.json"
 
 
 def collect_gradients(sweep: Path) -> dict:
-    """The logged stage-2 gradient norms (``<stage>/grad_norm``, before clipping) of every run of a sweep dir."""
+    """The logged stage-2 gradient norms (``<stage>/grad_norm``, before clipping) of every run of a sweep dir, and
+    each run's ``wall_s``: seconds from its first to its last logged scalar (the run's length, less its set-up)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     runs = []
     for run in sorted(p for p in sweep.iterdir() if (p / "tb").is_dir()):
         events = EventAccumulator(str(run / "tb"), size_guidance={"scalars": 0})
         events.Reload()
+        tags = events.Tags()["scalars"]
         norms = {tag.split("/")[0]: [e.value for e in events.Scalars(tag)]
-                 for tag in events.Tags()["scalars"] if tag.endswith("/grad_norm")}
-        runs.append({"run": run.name, "grad_norm": norms})
+                 for tag in tags if tag.endswith("/grad_norm")}
+        times = [e.wall_time for tag in tags for e in events.Scalars(tag)]
+        runs.append({"run": run.name, "grad_norm": norms, "wall_s": round(max(times) - min(times), 1)})
     return {"command": f"python tools/results_tables.py --collect-gradients {sweep}", "runs": runs}
 
 

@@ -42,7 +42,7 @@ import yaml
 
 __all__ = ["random_chain_urdf", "random_actuators", "write_urdf", "moving_joint_names", "shipped_arm_urdf",
            "mimic_joints", "resolve_mimic_chains", "floating_to_fixed", "independent_joint_names",
-           "moving_joint_names_any", "PinTwin"]
+           "moving_joint_names_any", "PinTwin", "PinProjected", "pin_twin"]
 
 
 def _f(x: float) -> str:
@@ -566,6 +566,53 @@ class PinTwin:
         prism = np.array(self.robot.is_prismatic)
         q[..., prism] = rng.uniform(-0.3, 0.3, shape)[..., prism]
         return q, rng.uniform(-2.0, 2.0, shape), rng.uniform(-4.0, 4.0, shape)
+
+
+class PinProjected(PinTwin):
+    """Pinocchio's plain model of the same file (``mimic=False``: every joint independent), evaluated
+    at ``q_full = J q + o`` and projected by hand, ``τ = Jᵀ τ_full``, ``M = Jᵀ M_full J``, for the files
+    whose mimic joints ``buildModelFromUrdf(mimic=True)`` refuses ("The parent joint of the mimic joint
+    is not in the kinematic tree": Pinocchio 4.1 wants each master before its mimics in its own
+    depth-first order, which talos' grippers do not keep). q̈ = solve(M, τ - h)."""
+
+    def __init__(self, robot, urdf_path):
+        import pinocchio as pin
+
+        self.pin, self.robot, self.has_mimic = pin, robot, True
+        model = pin.buildModelFromUrdf(str(urdf_path))
+        model.gravity.linear = robot.gravity.detach().cpu().numpy().astype(np.float64)
+        mim = robot.mimic
+        ids = [model.getJointId(name) for name in mim.joints]
+        assert model.nv == robot.n_bodies and all(k < model.njoints for k in ids), (model.nv, robot.n_bodies)
+        self.perm_v = np.array([model.joints[k].idx_v for k in ids])
+        self.q_slices = [(model.joints[k].idx_q, model.joints[k].nq) for k in ids]
+        self.J, self.o = mim.jacobian(robot.dof), np.array(mim.offset)
+        model.armature[:] = 0.0
+        model.armature[self.perm_v] = robot.armature.detach().cpu().numpy()
+        self.model, self.data = model, model.createData()
+
+    def q(self, q):
+        return pin_configuration(self.model.nq, self.q_slices, self.J @ q + self.o)
+
+    def v(self, v):
+        return pin_tangent(self.model.nv, self.perm_v, self.J @ v)
+
+    def ours(self, x):
+        x = super().ours(x)
+        return self.J.T @ x @ self.J if x.ndim == 2 else self.J.T @ x
+
+    def fd(self, q, qd, tau):
+        return np.linalg.solve(self.crba(q), tau - self.nle(q, qd))
+
+
+def pin_twin(robot, urdf_path) -> PinTwin:
+    """:class:`PinTwin`, or :class:`PinProjected` where Pinocchio's mimic model refuses the file."""
+    try:
+        return PinTwin(robot, urdf_path)
+    except ValueError as exc:
+        if "mimic joint is not in the kinematic tree" not in str(exc):
+            raise
+        return PinProjected(robot, urdf_path)
 
 
 # ---------------------------------------------------------------------------------------------

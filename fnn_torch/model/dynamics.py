@@ -44,7 +44,6 @@ import weakref
 import torch
 import torch.nn.functional as F
 
-from .robot import RobotModel
 
 __all__ = [
     "inverse_dynamics",
@@ -66,8 +65,19 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 # Input validation (public boundary only)
 # ---------------------------------------------------------------------------------------------
+_MODEL_TYPES: tuple[type, ...] = ()  # RobotModel, registered by fnn_torch.model.robot (which imports this module)
+
+
+def register_model(cls: type) -> type:
+    """Accept ``cls`` (:class:`~fnn_torch.model.robot.RobotModel`) as a robot: the model module registers its class,
+    so the loader can use the dynamics (its mass-matrix check) without the two importing each other."""
+    global _MODEL_TYPES
+    _MODEL_TYPES = (*_MODEL_TYPES, cls)
+    return cls
+
+
 def _check(robot: RobotModel, **arrays: torch.Tensor) -> None:
-    if not isinstance(robot, RobotModel):
+    if not isinstance(robot, _MODEL_TYPES):
         raise ValueError(f"robot must be a RobotModel (see fnn_torch.load_robot), got {type(robot).__name__}")
     n = robot.dof
     shapes = [robot.param_batch_shape]

@@ -53,8 +53,10 @@ import numpy as np
 import torch
 import yaml
 
+from .dynamics import mass_matrix, register_model
+
 __all__ = ["RobotModel", "Actuators", "Mimic", "load_robot", "robot_from_urdf", "BUILTIN_ROBOTS", "LearnableRobot",
-           "ActuatorFileWarning"]
+           "ActuatorFileWarning", "InertiaWarning"]
 
 BUILTIN_ROBOTS = ("one_link", "two_link", "puma560")
 _SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
@@ -62,6 +64,15 @@ _SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
 
 class ActuatorFileWarning(UserWarning):
     """A URDF was loaded without an actuator YAML beside it (ideal actuators assumed)."""
+
+
+class InertiaWarning(UserWarning):
+    """A link's inertia was accepted although not positive semi-definite: a negative eigenvalue
+    within round-off of the inertia's own scale (kept as shipped), or an invalid inertia on a link
+    welded to the fixed base, which does not enter the dynamics (ignored). One line: file, link,
+    eigenvalue, tolerance."""
+
+
 # Tensor fields that describe the rigid-body dynamics (hashed by the fingerprint).
 DYNAMIC_FIELDS = ("mass", "com", "inertia", "armature")
 _ACTUATOR_KEYS = {
@@ -368,6 +379,9 @@ class RobotModel:
         return dataclasses.replace(self, mass=mass, com=com, inertia=inertia)  # physical by construction
 
 
+register_model(RobotModel)  # fnn_torch.model.dynamics accepts it (the dynamics do not import this module)
+
+
 # ---------------------------------------------------------------------------------------------
 # Rigid-body helpers in float64 numpy (model building only; the algorithms use torch)
 # ---------------------------------------------------------------------------------------------
@@ -471,6 +485,8 @@ def _check_dynamic_parameter(robot: RobotModel, name: str, value) -> None:
     tol = 1e3 * torch.finfo(x.dtype).eps * scale
     symmetric = ((x - x.mT).abs().flatten(-2).amax(-1) <= tol)
     eig = torch.linalg.eigvalsh(torch.where(finite[..., None, None], x, 0.0))  # reads the lower triangle
+    # at least the URDF loader's round-off tolerance (_link_inertial), so a loaded model always passes
+    tol = torch.clamp(torch.maximum(tol, INERTIA_ROUNDOFF * eig.abs().amax(-1)), min=INERTIA_ZERO)
     bad = ~(finite & symmetric & (eig[..., 0] >= -tol))
     if bool(bad.any()):
         idx = tuple(int(i) for i in bad.nonzero()[0])
@@ -690,7 +706,9 @@ def _resolve_mimic(urdf, where: str) -> dict[str, tuple[str, float, float]]:
         _check_finite(where, f"joint {j.name!r} mimic offset", [o])
         master = joints.get(mim.joint)
         if master is None:
-            raise ValueError(f"{where}: joint {j.name!r} mimics joint {mim.joint!r}, which is not in the URDF")
+            alike = [k for k in joints if k.endswith(mim.joint)]  # a prefix added to the joints, not the mimics
+            hint = f" (did you mean one of {_names(alike)}?)" if alike else ""
+            raise ValueError(f"{where}: joint {j.name!r} mimics joint {mim.joint!r}, which is not in the URDF{hint}")
         if master.type == "fixed":
             raise ValueError(f"{where}: joint {j.name!r} mimics joint {mim.joint!r}, which is fixed; "
                              "a mimic joint must follow a moving joint")
@@ -709,8 +727,26 @@ def _resolve_mimic(urdf, where: str) -> dict[str, tuple[str, float, float]]:
     return resolved
 
 
-def _link_inertial(link, where: str) -> tuple[float, np.ndarray, np.ndarray]:
-    """Mass, COM and inertia about the COM in the link frame; validated (finiteness by _check_urdf)."""
+# A link inertia's negative eigenvalue λ_min is (λ_max: its largest eigenvalue, kg m²)
+#   >= -INERTIA_ZERO          zero written with round-off (ixx="1e-20" and the like): accepted silently;
+#   >= -INERTIA_ROUNDOFF λ_max round-off of the inertia's own scale (printed digits): accepted, InertiaWarning;
+#   below both               not an inertia: refused, unless the link is welded to the fixed base.
+INERTIA_ROUNDOFF = 1e-6
+INERTIA_ZERO = 1e-12  # kg m², the inertia of 1 kg at 1 µm: below anything a link of a real robot has
+
+
+def _link_inertial(link, where: str, on_base: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+    """Mass, COM and inertia about the COM in the link frame; validated (finiteness by _check_urdf).
+
+    The inertia must be positive semi-definite within round-off (``INERTIA_ZERO``, ``INERTIA_ROUNDOFF``
+    above). Within round-off it is kept as shipped, not projected onto the PSD cone: Pinocchio uses the
+    value as shipped, and the change would be below the file's own printed digits anyway; an
+    :class:`InertiaWarning` names the link, the eigenvalue and the tolerance. Beyond it the file is
+    refused in one line, except on a link welded to the fixed base (``on_base``), whose inertia does
+    not enter the joint-space dynamics: it is ignored with an InertiaWarning (tiago's antennas).
+    The triangle inequality (λ_1 + λ_2 >= λ_3, realisable by some mass distribution) is not checked:
+    a PSD inertia gives well-posed dynamics, and published models break it (the puma560 of Armstrong
+    et al. and Corke, where link 1 has only I_yy; pr2, allegro, romeo of example-robot-data)."""
     inertial = link.inertial
     if inertial is None:
         return 0.0, np.zeros(3), np.zeros((3, 3))
@@ -720,11 +756,26 @@ def _link_inertial(link, where: str) -> tuple[float, np.ndarray, np.ndarray]:
     R, c = _pose(inertial.origin)
     I = np.array(inertial.inertia.to_matrix(), dtype=np.float64) if inertial.inertia is not None else np.zeros((3, 3))
     eig = np.linalg.eigvalsh(I)
-    if eig.min() < -1e-12 * max(1.0, abs(eig).max()):
+    scale = float(abs(eig).max())
+    tol = max(INERTIA_ROUNDOFF * scale, INERTIA_ZERO)
+    lam = float(eig.min())
+    shown = f"eigenvalues [{', '.join(f'{e:.6g}' for e in eig)}] kg m²"
+    if lam >= -INERTIA_ZERO:
+        pass
+    elif lam >= -tol:
+        warnings.warn(f"{where}: link {link.name!r} inertia has eigenvalue {lam:.3g} kg m², within round-off "
+                      f"of its scale (tolerance -{INERTIA_ROUNDOFF:g} x {scale:.3g} = {-tol:.3g} kg m²): loaded as "
+                      "shipped", InertiaWarning, stacklevel=3)
+    elif on_base:
+        warnings.warn(f"{where}: link {link.name!r} has an inertia that is not positive semi-definite ({shown}, "
+                      f"tolerance {-tol:.3g}); ignored: the link is welded to the fixed base, so its inertia does "
+                      "not enter the dynamics", InertiaWarning, stacklevel=3)
+        return 0.0, np.zeros(3), np.zeros((3, 3))
+    else:
         raise ValueError(
-            f"{where}: link {link.name!r} has an inertia that is not positive (semi-)definite (eigenvalues "
-            f"{eig.tolist()}); a link's rotational inertia must be symmetric positive definite, or zero for a "
-            "massless link")
+            f"{where}: link {link.name!r} has an inertia that is not positive (semi-)definite ({shown}; round-off "
+            f"tolerance {-tol:.3g} = -{INERTIA_ROUNDOFF:g} x the largest); a link's rotational inertia must be "
+            "symmetric positive definite, or zero for a massless link")
     return m, c, R @ I @ R.T
 
 
@@ -835,17 +886,19 @@ def robot_from_urdf(
     name: str | None = None,
     source: str = "",
 ) -> RobotModel:
-    """Build a :class:`RobotModel` from URDF text (topology and limits via pytorch-kinematics).
+    """Build a :class:`RobotModel` from URDF text (parsed by the URDF parser bundled with pytorch-kinematics).
 
     ``urdf_text``: the file's bytes (decoded as its XML declaration says) or a decoded str.
     ``source`` is the URDF's path (``load_robot`` passes it); errors in the URDF name it, in one
     line. Only links, joints and inertials are read: visual, collision, material, transmission,
     gazebo and sensor elements are ignored quietly. A floating joint from the root link (a floating
     base) is loaded as fixed, with a warning. Mimic joints: see the module docstring.
-    """
-    import pytorch_kinematics as pk
-    from lxml import etree
 
+    Inertias are checked as :func:`_link_inertial` says (round-off accepted with an
+    :class:`InertiaWarning`); a model in which some joint moves no mass (no ``<inertial>`` at all,
+    or a massless subtree without rotor inertia) is refused, see :func:`_check_moves_mass`.
+    Massless intermediate links (frames between the joints of a wrist) are fine.
+    """
     where = f"URDF {source}" if source else "URDF (text)"
     xml = _read_xml(urdf_text, where)
     urdf = _parse_urdf(xml, where)
@@ -857,24 +910,20 @@ def robot_from_urdf(
                       stacklevel=2)
         for j in floating:
             j.type = "fixed"
-        for element in xml.iterfind("joint"):
-            if element.get("name") in names:
-                element.set("type", "fixed")
     mimic_of = _resolve_mimic(urdf, where)
     if not any(j.type != "fixed" for j in urdf.joints):
         raise ValueError(f"{where}: URDF has no moving joint (revolute, continuous or prismatic)")
-    with _QuietParser():
-        chain = pk.build_chain_from_urdf(etree.tostring(xml, encoding="unicode"))  # topology, types, limits
-
-    # Depth-first walk of pytorch-kinematics' frame tree: a parent precedes its children.
+    # Depth-first walk from the root link, a link's child joints in file order (the order of
+    # pytorch-kinematics' chain, which earlier versions built): a parent precedes its children.
+    children: dict[str, list] = {}
+    for j in urdf.joints:
+        children.setdefault(j.parent, []).append(j)
+    root = next(link.name for link in urdf.links if link.name not in {j.child for j in urdf.joints})
     body_joints, body_types, parents, tree, axes = [], [], [], [], []
-    link_body: dict[str, tuple[int, tuple[np.ndarray, np.ndarray]]] = {}
-    root = chain._root
-    link_body[root.link.name] = (-1, (np.eye(3), np.zeros(3)))
+    link_body: dict[str, tuple[int, tuple[np.ndarray, np.ndarray]]] = {root: (-1, (np.eye(3), np.zeros(3)))}
 
-    def walk(frame) -> None:
-        for child in frame.children:
-            j = urdf.joint_map[child.joint.name]
+    def walk(link: str) -> None:
+        for j in children.get(link, ()):
             parent_body, parent_pose = link_body[j.parent]
             pose = _compose(parent_pose, _pose(j.origin))
             if j.type == "fixed":
@@ -889,12 +938,10 @@ def robot_from_urdf(
                 tree.append(pose)
                 axes.append(axis / np.linalg.norm(axis))
                 link_body[j.child] = (len(body_joints) - 1, (np.eye(3), np.zeros(3)))
-            walk(child)
+            walk(j.child)
 
     walk(root)
     nb = len(body_joints)
-    pk_names = chain.get_joint_parameter_names()
-    assert list(pk_names) == body_joints, (pk_names, body_joints)
 
     # Independent joints (coordinates) and the map of every body to the one it follows.
     coords = [b for b, jname in enumerate(body_joints) if jname not in mimic_of]
@@ -910,22 +957,22 @@ def robot_from_urdf(
     # Compose inertia of every link into its body (fixed joints merged).
     mass, com, inertia = np.zeros(nb), np.zeros((nb, 3)), np.zeros((nb, 3, 3))
     for link in urdf.links:
-        m, c, I = _link_inertial(link, where)
         body, (R, p) = link_body[link.name]
+        m, c, I = _link_inertial(link, where, on_base=body < 0)
         if body < 0 or m == 0 and not I.any():
             continue
         mass[body], com[body], inertia[body] = _combine_inertia(mass[body], com[body], inertia[body],
                                                                 m, R @ c + p, R @ I @ R.T)
 
-    lower, upper = (np.array(v, dtype=np.float64) for v in chain.get_joint_limits())
-    _, vel = chain.get_joint_velocity_limits()
-    _, eff = chain.get_joint_effort_limits()
-    for i, t in enumerate(body_types):
-        if t == "continuous":
-            lower[i], upper[i] = -math.inf, math.inf
-        if t != "continuous" and lower[i] == 0 and upper[i] == 0:  # URDF default when <limit> lacks bounds
-            lower[i], upper[i] = -math.inf, math.inf
-    vel, eff = np.abs(np.array(vel, dtype=np.float64)), np.abs(np.array(eff, dtype=np.float64))
+    # Limits: none without <limit>, on a continuous joint, or when <limit> has neither bound (both default to 0)
+    lower, upper, vel, eff = (np.full(nb, sign * math.inf) for sign in (-1, 1, 1, 1))
+    for i, (jname, t) in enumerate(zip(body_joints, body_types)):
+        lim = urdf.joint_map[jname].limit
+        if lim is None:
+            continue
+        if t != "continuous" and not (lim.lower == 0 and lim.upper == 0):
+            lower[i], upper[i] = float(lim.lower), float(lim.upper)
+        vel[i], eff[i] = (abs(float(x)) if x is not None else math.inf for x in (lim.velocity, lim.effort))
     if mimic is not None:  # a coordinate's limits are its own joint's
         lower, upper, vel, eff = (x[coords] for x in (lower, upper, vel, eff))
 
@@ -941,7 +988,7 @@ def robot_from_urdf(
     tool_body, (tool_R, tool_p) = link_body[tool_link]
 
     t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
-    return RobotModel(
+    robot = RobotModel(
         name=name or urdf.name or "robot",
         joint_names=joint_names,
         joint_types=tuple(body_types[b] for b in coords),
@@ -966,6 +1013,83 @@ def robot_from_urdf(
         source=source,
         urdf_name=urdf.name or "",
     )
+    moving_links = [link for link in urdf.links if link_body[link.name][0] >= 0]
+    _check_moves_mass(robot, moving_links, where, act_path)
+    return robot
+
+
+def _names(names, most: int = 8) -> str:
+    """``['a', 'b', 'c']``, or the first ``most`` of them and how many more."""
+    names = list(names)
+    shown = ", ".join(repr(n) for n in names[:most])
+    return f"[{shown}]" if len(names) <= most else f"[{shown}, ... and {len(names) - most} more]"
+
+
+def _sample_configuration(robot: RobotModel) -> np.ndarray:
+    """A fixed generic configuration inside the limits, uniform in [lower, upper] clipped to ±π rad
+    (revolute) and ±0.5 m (prismatic), seed 0: a random draw misses the measure-zero set of singular
+    configurations (the aligned axes of a wrist at q = 0)."""
+    reach = np.where(np.array(robot.is_prismatic), 0.5, math.pi)
+    lo = np.maximum(robot.lower.detach().cpu().double().numpy(), -reach)
+    hi = np.minimum(robot.upper.detach().cpu().double().numpy(), reach)
+    return np.random.default_rng(0).uniform(np.minimum(lo, hi), np.maximum(lo, hi))
+
+
+def _check_moves_mass(robot: RobotModel, moving_links, where: str, act_path: Path | None) -> None:
+    """ValueError, one line, unless every joint moves some inertia: M(q) (armature included) must be
+    positive definite, else forward dynamics q̈ = M⁻¹(τ - h) is undefined and training fails far from here.
+
+    Three checks, from the most to the least telling message: (1) some moving link has mass or inertia
+    (a URDF without <inertial> is a kinematics-only file); (2) every joint has a massive link beyond it
+    or armature (a joint whose subtree is massless has a zero column of M at every q; massless
+    intermediate frames are fine as long as something massive hangs beyond them); (3) M at a generic
+    configuration (:func:`_sample_configuration`) is positive definite, naming the joint whose diagonal
+    is zero (a link whose mass sits on the joint axis and has no inertia about it) or the joints of the
+    weakest direction."""
+    r = robot.to(torch.float64, "cpu")
+    mass, inertia, armature = r.mass.numpy(), r.inertia.numpy(), r.armature.numpy()
+    carries = (mass > 0) | (np.abs(inertia).reshape(len(mass), 9).max(-1) > 0)
+    if not carries.any():
+        bare = [link.name for link in moving_links if link.inertial is None]
+        zeroed = [link.name for link in moving_links if link.inertial is not None]
+        why = "; ".join(([f"no <inertial> on links {_names(bare)}"] if bare else [])
+                        + ([f"mass 0 and inertia 0 on links {_names(zeroed)}"] if zeroed else []))
+        raise ValueError(f"{where}: no moving link has mass ({why}); the dynamics would be zero (M(q) = 0, no "
+                         "gravity torque): add <inertial> with <mass> and <inertia> to the moving links (a URDF "
+                         "written for kinematics or display only cannot be simulated)")
+    beyond = carries.copy()  # beyond[b]: body b or one of its descendants carries inertia
+    for b in reversed(range(r.n_bodies)):  # children after parents
+        if beyond[b] and r.parents[b] >= 0:
+            beyond[r.parents[b]] = True
+    coordinate = range(r.dof) if r.mimic is None else r.mimic.coordinate
+    moves = armature[[r.body_joint_names.index(j) for j in r.joint_names]] > 0
+    for b, k in enumerate(coordinate):
+        moves[k] |= beyond[b]
+    empty = [j for j, m in zip(r.joint_names, moves) if not m]
+    yaml_name = act_path if act_path is not None else "<arm>.yaml"
+    if empty:
+        which = f"joint {empty[0]!r}" if len(empty) == 1 else f"joints {_names(empty)[1:-1]}"
+        raise ValueError(f"{where}: {which} of robot {r.name!r} move{'s' * (len(empty) == 1)} no mass: every link "
+                         "beyond is massless (no <inertial> or mass 0), so M(q) has a zero row and column and the "
+                         "acceleration is undefined; add an <inertial> to a link beyond, make the joint fixed, "
+                         f"or give it rotor inertia (rotor_inertia in the actuator file {yaml_name})")
+    q = _sample_configuration(r)
+    M = mass_matrix(r, torch.as_tensor(q)).numpy()
+    d = np.diag(M)
+    scale = float(abs(d).max())
+    at = f"at the sample configuration q = [{', '.join(f'{x:.3g}' for x in q)}]"
+    thin = [j for j, x in zip(r.joint_names, d) if not x > 1e-12 * scale]
+    if thin:
+        raise ValueError(f"{where}: the mass matrix is singular {at}: M_jj = 0 for joint(s) {_names(thin)}; the "
+                         "links they carry have no inertia about their axis (a point mass on the axis, or no "
+                         "mass along a prismatic axis): add inertia to those links or rotor_inertia in the "
+                         f"actuator file {yaml_name}")
+    w, V = np.linalg.eigh(M)
+    if not w[0] > 1e-12 * scale:
+        weakest = [r.joint_names[k] for k in np.argsort(-abs(V[:, 0])) if abs(V[k, 0]) > 0.1 * abs(V[:, 0]).max()]
+        raise ValueError(f"{where}: the mass matrix is not positive definite {at} (smallest eigenvalue {w[0]:.3g}, "
+                         f"largest {w[-1]:.3g}): joints {_names(weakest)} can move together without moving any "
+                         "mass (massless links between joints with the same axis)")
 
 
 def load_robot(name_or_path: str | os.PathLike, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu",
@@ -1017,7 +1141,11 @@ class LearnableRobot(torch.nn.Module):
         if "inertia" in learn:
             eye = torch.eye(3, dtype=robot.dtype, device=robot.device)
             # jitter keeps the Cholesky factor defined for zero (massless) inertias
-            self.inertia_chol = torch.nn.Parameter(torch.linalg.cholesky(robot.inertia + 1e-12 * eye))
+            L, info = torch.linalg.cholesky_ex(robot.inertia + 1e-12 * eye)
+            if bool((info > 0).any()):  # a round-off negative eigenvalue the loader accepts: start from 0 there
+                w, V = torch.linalg.eigh(robot.inertia)
+                L = torch.linalg.cholesky((V * w.clamp(min=0).unsqueeze(-2)) @ V.mT + 1e-12 * eye)
+            self.inertia_chol = torch.nn.Parameter(L)
         if "armature" in learn:
             self.sqrt_armature = torch.nn.Parameter(robot.armature.sqrt())
 

@@ -3,6 +3,7 @@
     python export.py run_dir=outputs/train/two_link-paper_simulation/<time>                    # NumPy only
     python export.py run_dir=<run> format=numba                                                # numba-compiled
     python export.py run_dir=<run> controller=pid out=deploy/pid overwrite=true
+    python export.py run_dir=<a run still training> allow_unfinished=true                    # marked unfinished
 
 The export dir holds ``controller.py`` (NumPy, and numba for format=numba; no torch, no fnn_torch),
 ``params.npz`` and ``manifest.json``; on the robot::
@@ -10,6 +11,11 @@ The export dir holds ``controller.py`` (NumPy, and numba for format=numba; no to
     import sys; sys.path.insert(0, "<export dir>"); import controller
     ctrl = controller.load()
     u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)    # every dt s (manifest.json), holding the integral state
+
+``load()`` checks the export (hashes, manifest against parameters) and ``step()`` raises
+``controller.ExportRuntimeError`` rather than return a non-finite u (docs/guides/export.md). A run that
+did not finish is refused unless ``allow_unfinished=true``; two exports into one ``out=`` at once: one
+lands, the other is refused.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ TOP_LEVEL = {
     "format": one_of(FORMATS),
     "out": rule(lambda v: isinstance(v, str) and v != "", "an export dir", optional=True),
     "overwrite": boolean(),
+    "allow_unfinished": boolean(),
 }
 SECTIONS = ("controller",)  # conf/controller/<name>.yaml (a config group) or null: only its name is read
 
@@ -48,20 +55,29 @@ def check(cfg: dict) -> dict:
 def export(cfg: dict) -> Path:
     """The checked config's controller (the run's main one where ``controller`` is null), exported."""
     name = (cfg.get("controller") or {}).get("name")
-    return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"])
+    return export_run(cfg["run_dir"], cfg["format"], name, cfg["out"], overwrite=cfg["overwrite"],
+                      allow_unfinished=cfg["allow_unfinished"])
+
+
+def summary(out: Path) -> list[str]:
+    """What export.py prints about the export dir ``out``: from its manifest, unfinished runs flagged."""
+    m = json.loads((out / "manifest.json").read_text())
+    compiled = f", compiled in {m['compile_s']:.2f} s" if "compile_s" in m else ""
+    lines = [f"exported {m['controller']} ({m['mode']} mode, {m['dof']} joints {', '.join(m['joint_names'])}, "
+             f"dt = {m['dt']} s, u in {', '.join(sorted(set(m['u_units'])))}) as {m['format']}{compiled}"]
+    if "unfinished" in m:
+        lines.append(f"  UNFINISHED run ({m['unfinished']}): exported as asked (allow_unfinished=true); the manifest "
+                     "says so")
+    return lines + [f"  {out}/controller.py, params.npz, manifest.json",
+                    f'  use: import sys; sys.path.insert(0, "{out}"); import controller; ctrl = controller.load(); '
+                    "u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)"]
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="export")
 def main(cfg: DictConfig) -> None:
     with checked_config(cfg, check) as config:
         out = export(config)
-    m = json.loads((out / "manifest.json").read_text())
-    compiled = f", compiled in {m['compile_s']:.2f} s" if "compile_s" in m else ""
-    print(f"exported {m['controller']} ({m['mode']} mode, {m['dof']} joints {', '.join(m['joint_names'])}, "
-          f"dt = {m['dt']} s, u in {', '.join(sorted(set(m['u_units'])))}) as {m['format']}{compiled}")
-    print(f"  {out}/controller.py, params.npz, manifest.json")
-    print(f'  use: import sys; sys.path.insert(0, "{out}"); import controller; ctrl = controller.load(); '
-          "u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)")
+    print("\n".join(summary(out)))
 
 
 if __name__ == "__main__":

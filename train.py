@@ -141,7 +141,7 @@ def main(cfg: DictConfig) -> float:
     an evaluation RMSE (no tuning on the evaluation references); under task=paper_protocol, which has no
     held-out set, the evaluation RMSE of the scenario it trained on."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    with checked_config(cfg, validate, run_dir) as config:  # a refused start leaves no empty run dir behind
+    with checked_config(cfg, validate, run_dir, owner="train") as config:  # refused starts leave no empty run dir
         return train(config, run_dir, save_config=True)
 
 

@@ -8,7 +8,8 @@ defaults:
 run_dir: null           # a train run dir (reads .hydra/config.yaml and checkpoints/)
 format: numpy           # numpy (NumPy only, plain Python on lists) or numba (the same step, numba.njit-compiled)
 out: null               # the export dir (null: outputs/export/<run dir name>-<controller>-<format>)
-overwrite: false        # true: replace a previous export in out (only a dir holding a manifest.json)
+overwrite: false        # true: replace a previous export in out (only an export dir: its manifest.json, no other files)
+allow_unfinished: false # true: export a run that did not finish (no last.pt, or stage not done); the manifest says so
 
 hydra:
   output_subdir: null   # export.py writes no .hydra/ of its own: the export dir's manifest.json records the run

@@ -10,10 +10,15 @@ spin), so lateness does not accumulate. In the period the loop measures the plan
 exported ``step`` (the part a robot runs) and advances the package's torch plant by one period
 (the part the robot's physics does). Reported at the end: the period jitter (actual start-to-start
 period minus T: p50 / p99 / max), the controller step's and the whole cycle's compute time, the
-deadline misses (a cycle whose work overran its period), and the tracking RMSE. ``--spin-us 2000``
+deadline misses (a cycle whose work overran its period), the refused steps, and the tracking RMSE. ``--spin-us 2000``
 busy-waits the whole period (no sleep: on a VM a sleeping core wakes slowly, and the step after it runs
 several times slower); ``--cpu`` pins the loop to one core, ``--fifo`` asks for SCHED_FIFO (then keep
 some sleep: Linux throttles a FIFO task that never sleeps, 50 ms in every second by default).
+
+A refused step (the export's ``ExportRuntimeError``: a non-finite measurement, or finite inputs whose u
+would not be finite) is handled as a robot should: hold the last safe command for that period, ``reset()``
+the controller's integral, and go on; with no safe command yet, or ``--max-refused`` refusals in a row,
+stop (a robot would brake there). A damaged or edited export is refused when it loads.
 
 Without ``--export`` the controller is built here: the proposed FF-NN + FN-GS for the servo two_link
 of the paper's Table 2 plant, its FF-NN fitted on the nominal servo's inverse dynamics (stage 1,
@@ -43,7 +48,7 @@ sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import fnn_torch  # noqa: E402
 from fnn_torch.run.experiment import build_plant  # noqa: E402
-from fnn_torch.run.export import export_controller, load_exported  # noqa: E402
+from fnn_torch.run.export import ExportError, export_controller, load_exported  # noqa: E402
 from fnn_torch.sim.rollout import LoopState, StepInputs, Timing, control_step  # noqa: E402
 
 
@@ -114,13 +119,15 @@ def main(argv=None) -> int:
     ap.add_argument("--omega", type=float, default=2.0, help="rad/s, its frequency")
     ap.add_argument("--spin-us", type=float, default=300.0, help="µs before each deadline to stop sleeping and spin")
     ap.add_argument("--substeps", type=int, default=2, help="plant integration steps per period (semi-implicit)")
+    ap.add_argument("--max-refused", type=int, default=10,
+                    help="refused steps in a row (held commands) before the loop stops, as a robot would brake")
     ap.add_argument("--cpu", type=int, help="pin the process to this CPU (Linux sched_setaffinity)")
     ap.add_argument("--fifo", type=int, metavar="PRIORITY",
                     help="run under SCHED_FIFO at this priority, 1-99 (Linux; root or CAP_SYS_NICE)")
     args = ap.parse_args(argv)
-    if not (args.duration > 0 and args.rate > 0 and args.substeps >= 1):
-        ap.error(f"--duration, --rate and --substeps must be positive, got {args.duration}, {args.rate}, "
-                 f"{args.substeps}")
+    if not (args.duration > 0 and args.rate > 0 and args.substeps >= 1 and args.max_refused >= 1):
+        ap.error(f"--duration, --rate, --substeps and --max-refused must be positive, got {args.duration}, "
+                 f"{args.rate}, {args.substeps}, {args.max_refused}")
     torch.set_num_threads(1)
     period = 1.0 / args.rate
 
@@ -131,11 +138,14 @@ def main(argv=None) -> int:
             print(f"exported a fresh controller into {export_dir} in {time.perf_counter() - t0:.1f} s")
         else:
             export_dir = args.export
-        ctrl = load_exported(export_dir)
+        try:
+            ctrl = load_exported(export_dir)  # checked: hashes, and the manifest against the parameters
+        except ExportError as exc:
+            ap.error(str(exc))
         m = ctrl.manifest
-        if abs(m["dt"] - period) > 1e-9:
+        if abs(ctrl.dt - period) > 1e-9:  # ctrl.dt: the period the integral advances by
             ap.error(f"--rate {args.rate} Hz is a period of {period} s, but the export integrates with "
-                     f"dt = {m['dt']} s; use --rate {1 / m['dt']:g}")
+                     f"dt = {ctrl.dt} s; use --rate {1 / ctrl.dt:g}")
         try:
             robot = fnn_torch.load_robot(args.robot or m["robot"]["name"])
         except (ValueError, OSError) as exc:
@@ -149,7 +159,11 @@ def main(argv=None) -> int:
         print(f"{m['controller']} ({m['mode']} mode, {robot.name}: {', '.join(m['joint_names'])}), format "
               f"{m['format']}{f', loaded in {ctrl.compile_s:.2f} s' if m['format'] == 'numba' else ''}")
         realtime_setup(args)
-        run(ctrl, plant, args, period)
+        try:
+            run(ctrl, plant, args, period)
+        except FloatingPointError as exc:  # stopped: refused steps in a row, or the closed loop diverged
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     return 0
 
 
@@ -180,6 +194,8 @@ def run(ctrl, plant, args, period: float) -> None:
     starts, compute, cycle = np.empty(steps), np.empty(steps), np.empty(steps)
     err = np.empty((steps, n))
     spin = args.spin_us * 1e-6
+    refused_error = getattr(ctrl, "ExportRuntimeError", ValueError)  # ValueError: an export of format 1
+    u_safe, refused, in_a_row = None, 0, 0
     gc.collect()
     gc.disable()
     try:
@@ -192,7 +208,18 @@ def run(ctrl, plant, args, period: float) -> None:
                 err[k] = refs[k][0] - state.q[0].numpy()  # e = q_ref - q at the start of period k
                 q_now, qd_now = q_m[0].numpy(), qd_m[0].numpy()
                 c0 = time.perf_counter()
-                u = ctrl.step(q_now, qd_now, *refs[k])  # the robot's part
+                try:
+                    u = ctrl.step(q_now, qd_now, *refs[k])  # the robot's part
+                    u_safe, in_a_row = u, 0
+                except refused_error as exc:  # never a non-finite u: hold the last safe one, restart the integral
+                    refused, in_a_row = refused + 1, in_a_row + 1
+                    ctrl.reset()
+                    if u_safe is None or in_a_row >= args.max_refused:
+                        raise FloatingPointError(f"step {k} (t = {k * period:.3f} s) refused {in_a_row} time(s) in a "
+                                                 f"row, stopping (a robot would brake here): {exc}") from None
+                    u = u_safe
+                    if refused == 1:
+                        print(f"note: step {k} refused, holding the last safe command: {exc}", file=sys.stderr)
                 compute[k] = time.perf_counter() - c0
                 held.u = torch.from_numpy(u).unsqueeze(0)
                 inputs = StepInputs(tuple(x[k] for x in (ref.q, ref.qd, ref.qdd)))
@@ -211,6 +238,7 @@ def run(ctrl, plant, args, period: float) -> None:
     print(f"cycle (step + simulated plant):   {percentiles(cycle * 1e6)}")
     print(f"deadline misses: {misses} of {steps} cycles overran the {period * 1e3:g} ms period "
           f"(controller step alone: {int((compute > period).sum())})")
+    print(f"refused steps: {refused} of {steps} (each held the last safe command and reset the integral)")
     rmse = np.sqrt((err ** 2).mean(0))
     print(f"tracking RMSE = {float(rmse.mean()):.3e} rad (mean over joints); per joint "
           f"[{', '.join(f'{r:.3e}' for r in rmse)}] rad, {math.degrees(float(rmse.max())):.3g} deg at most; "

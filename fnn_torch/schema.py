@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import signal
 import typing
 from dataclasses import MISSING, dataclass, field
 from typing import Any, Callable
@@ -25,12 +27,19 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 __all__ = ["ConfigError", "Rule", "rule", "positive", "at_least", "non_negative", "finite", "one_of", "seed_range",
-           "boolean", "check_top_level", "check_section", "first_line"]
+           "boolean", "check_top_level", "check_section", "first_line", "kill_point"]
 
 
 def first_line(exc: BaseException) -> str:
     """The first line of an exception's message (its type's name when it has none): one-line errors quote it."""
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def kill_point(name: str) -> None:
+    """Tests only: with ``FNN_TORCH_TEST_KILL_AT=<name>`` the process ends here by SIGKILL (as ``kill -9``: no
+    clean-up), so a test can check what a kill at this point leaves. Points are named ``<script>:<point>``."""
+    if os.environ.get("FNN_TORCH_TEST_KILL_AT") == name:
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 class ConfigError(ValueError):

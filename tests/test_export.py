@@ -393,6 +393,14 @@ def save_modules(run: Path, config: dict, nominal, **modules) -> None:
                                                             "metrics": {}})
 
 
+def save_last(run: Path, config: dict, nominal, stage: str = "done", epoch: int | None = None) -> None:
+    """last.pt as train.py writes it: the stage the run is in (``done``: finished)."""
+    state = {"stage": stage, **({} if epoch is None else {"epoch": epoch})}
+    save_checkpoint(run / "checkpoints" / "last.pt", {"kind": "last", "config": config,
+                                                      "robot": nominal.fingerprint(), "train_state": state,
+                                                      "metrics": {}})
+
+
 def test_export_run_rebuilds_the_runs_controller(tmp_path):
     run, config = fake_run(tmp_path, "robot=two_link", "plant.mode=servo")
     two = robot("two_link")
@@ -402,6 +410,7 @@ def test_export_run_rebuilds_the_runs_controller(tmp_path):
     fb = FNGS(2, dt=config["timing"]["train"]["control_dt"], integral_limit=s["fngs"]["integral_limit"])
     controller.feedback = perturbed(fb, 6)
     save_modules(run, config, two, ffnn=controller.feedforward, fngs=controller.feedback)
+    save_last(run, config, two)
     out = export_run(run, "numpy", out_dir=tmp_path / "out")
     ctrl = load_exported(out)
     steps, _ = closed_loop("two_link", "servo", controller, horizon=1.0)

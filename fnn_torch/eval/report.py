@@ -10,10 +10,13 @@ metrics.csv; :func:`write_outputs` writes the three files and prints the report.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import os
 from pathlib import Path
 
+from ..schema import kill_point
 from .evaluation import format_table, verdict
 from .metrics import METRIC_UNITS
 
@@ -174,11 +177,26 @@ def nan_to_null(x):
 
 
 def write_outputs(out_dir: Path, out: dict, rows: list[list], report: list[str]) -> dict:
-    """``out`` as strict JSON in metrics.json, ``rows`` in metrics.csv, ``report`` in report.md (and printed)."""
-    (out_dir / "metrics.json").write_text(json.dumps(nan_to_null(out), indent=2, allow_nan=False))
-    with open(out_dir / "metrics.csv", "w", newline="") as f:
-        csv.writer(f).writerows(rows)
-    (out_dir / "report.md").write_text("\n".join(report))
+    """``out`` as strict JSON in metrics.json, ``rows`` in metrics.csv, ``report`` in report.md (and printed).
+
+    Each file is written to a temp file ``.<name>.<pid>.tmp`` and renamed into place, report.md last: an
+    evaluation is complete when its report.md exists, and a kill at any point leaves no half-written file.
+    """
+    def write(name: str, text: str) -> None:
+        tmp = out_dir / f".{name}.{os.getpid()}.tmp"
+        with open(tmp, "w", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        kill_point(f"evaluate:{name}")  # tests only: the temp file written, not yet renamed
+        os.replace(tmp, out_dir / name)
+
+    kill_point("evaluate:outputs")  # tests only: figures and tb/ written, no metrics yet
+    write("metrics.json", json.dumps(nan_to_null(out), indent=2, allow_nan=False))
+    table = io.StringIO()
+    csv.writer(table).writerows(rows)
+    write("metrics.csv", table.getvalue())
+    write("report.md", "\n".join(report))
     print("\n".join(report))
     print(f"outputs: {out_dir}")
     return out

@@ -7,7 +7,10 @@ other exception is a bug and keeps its traceback. ``HYDRA_FULL_ERROR=1`` shows t
 every error.
 
 ``checked_config`` is how each of the four scripts (train.py, evaluate.py, identify.py, export.py)
-reads its config: Hydra's composition as plain data, through the script's check, before any work.
+reads its config: Hydra's composition as plain data, through the script's check, before any work;
+with ``owner`` (the script's name) it then claims the script's output dir
+(:func:`fnn_torch.run.rundir.claim_dir`: a dir another script made, the working directory, the
+source tree and a config value that would rename or move a templated ``hydra.run.dir`` are refused).
 A check is built from :mod:`fnn_torch.schema`: ``check_top_level`` for the top-level keys (a dict of
 rule fields), ``check_section`` for each section (a dataclass), then the rules across keys.
 """
@@ -24,12 +27,12 @@ import yaml
 from omegaconf import OmegaConf
 
 from ..learn.logs import LogError
-from ..schema import ConfigError
+from ..schema import ConfigError, kill_point
 from .checkpoint import CheckpointError
 from .export import ExportError
-from .rundir import RunDirError, removed_if_left_empty
+from .rundir import RunDirError, check_dir_names, claim_dir, removed_if_left_empty
 
-__all__ = ["USER_ERRORS", "run_cli", "checked_config", "one_line", "save_config_dir"]
+__all__ = ["USER_ERRORS", "run_cli", "checked_config", "one_line", "save_config_dir", "kill_point"]
 
 # LogError: a measured log (data=) that cannot be used; ExportError: a controller export.py cannot write;
 # FloatingPointError: a training or rollout that diverged (SimulationError is one); OSError: the disk.
@@ -95,25 +98,60 @@ def run_cli(main) -> None:
         sys.stderr = stderr
 
 
+def _hydra_dir() -> tuple[str, str, str] | None:
+    """(the job's run dir as written, with its interpolations; as Hydra made it, before normalising ``..``; the
+    setting that names it) while a Hydra job runs, else None. Hydra's ``now`` resolver is cached: the second is
+    the dir Hydra made."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return None
+    hc = HydraConfig.get()
+    names = (("sweep", "dir"), ("sweep", "subdir")) if hc.mode == RunMode.MULTIRUN else (("run", "dir"),)
+    raw = {group: OmegaConf.to_container(hc[group], resolve=False) for group, _ in names}
+    written = "/".join(str(raw[group][key]) for group, key in names)
+    setting = f"hydra.{'.'.join(names[-1])}=<{'name' if len(names) > 1 else 'dir'}>"
+    return written, os.path.join(*(str(hc[group][key]) for group, key in names)), setting
+
+
 @contextlib.contextmanager
-def checked_config(cfg, check: Callable[[dict], dict], out_dir: Path | None = None) -> Iterator[dict]:
+def checked_config(cfg, check: Callable[[dict], dict], out_dir: Path | None = None,
+                   owner: str | None = None) -> Iterator[dict]:
     """``cfg`` (Hydra's DictConfig) resolved to plain data and passed through ``check``, the script's schema.
 
     A bad key is a one-line :class:`~fnn_torch.schema.ConfigError` before any work. With ``out_dir``, an error
-    raised here or in the body leaves no empty ``out_dir`` behind (the dir Hydra made for the run).
+    raised here or in the body leaves no empty ``out_dir`` behind (the dir Hydra made for the run). With
+    ``owner`` too, ``out_dir`` is then claimed as that script's (:func:`~fnn_torch.run.rundir.claim_dir`), after
+    the names that the templated run dir takes from config keys are checked
+    (:func:`~fnn_torch.run.rundir.check_dir_names`).
     """
-    with removed_if_left_empty(out_dir) if out_dir is not None else contextlib.nullcontext():
-        yield check(OmegaConf.to_container(cfg, resolve=True))
+    hydra_dir = _hydra_dir() if out_dir is not None else None
+    made = hydra_dir[1] if hydra_dir and os.path.abspath(hydra_dir[1]) == os.path.abspath(out_dir) else out_dir
+    with removed_if_left_empty(made) if out_dir is not None else contextlib.nullcontext():
+        config = check(OmegaConf.to_container(cfg, resolve=True))
+        if owner is not None and out_dir is not None:
+            if hydra_dir is not None:
+                check_dir_names(config, hydra_dir[0], instead=hydra_dir[2])
+            claim_dir(out_dir, owner)
+        yield config
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """``text`` into ``path`` via a temp file in its dir and ``os.replace``: a kill leaves the old file or the new."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def save_config_dir(out_dir: Path, config: dict, overrides: list[str], hydra_yaml: str) -> None:
     """``<out>/.hydra/``: the validated config (what ``evaluate.py run_dir=`` reads), the overrides, Hydra's config.
 
     The entry scripts write it themselves after their checks (``hydra.output_subdir: null``), so a
-    refused run never overwrites the record of another.
+    refused run never overwrites the record of another. Each file is replaced atomically.
     """
     out = Path(out_dir) / ".hydra"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    (out / "overrides.yaml").write_text(yaml.safe_dump(overrides))
-    (out / "hydra.yaml").write_text(hydra_yaml)
+    _write_atomic(out / "config.yaml", yaml.safe_dump(config, sort_keys=False))
+    _write_atomic(out / "overrides.yaml", yaml.safe_dump(overrides))
+    _write_atomic(out / "hydra.yaml", hydra_yaml)

@@ -8,7 +8,27 @@ write a directory that needs neither torch nor fnn_torch:
 * ``controller.py``: ``load(directory) -> Controller``; ``Controller.step(q, qd, q_ref, qd_ref, qdd_ref) -> u``
   (each a length-n float64 array; the integral of the error is held between calls), ``reset()``;
 * ``params.npz``: weights, gains and the nominal model's kinematic tree and inertias (the decoupling);
-* ``manifest.json``: controller, mode, dof, joint names, control period, units of u, robot fingerprint.
+* ``manifest.json``: controller, mode, dof, joint names, control period, units of u, robot fingerprint,
+  the SHA-256 of ``params.npz`` and ``controller.py``, and ``unfinished`` where the run was not.
+
+An export checks itself. ``load()`` refuses, in one line (``ExportIntegrityError``, a ``ValueError``
+defined in ``controller.py``) naming the file, the field, the value found and the one expected: a
+changed ``params.npz`` or ``controller.py`` (hash), a manifest that disagrees with the parameters (dof,
+dt, limits, the flags the step branches on), an array of the wrong name, shape or dtype, a non-finite
+parameter, an index out of range. ``step()`` never returns a non-finite u: it raises
+``ExportRuntimeError`` (a ``ValueError``) for a non-finite input and for finite inputs whose u or ∫e
+come out non-finite, and leaves the state alone; a loop then holds its last safe command (or brakes)
+and calls ``reset()`` before it resumes.
+
+The export dir is written beside ``out_dir`` (``.<name>.export-<pid>-<hex>``) and renamed into place;
+"exists / overwrite" is decided by the rename itself (Linux ``renameat2``: ``RENAME_NOREPLACE``
+without overwrite, so of two concurrent exports into one dir exactly one succeeds and the other
+refuses; ``RENAME_EXCHANGE`` with it, so a reader sees the old export or the new one, never none, and
+the old one is removed only after the swap). Only a directory that is an export (its manifest, no file
+an export does not write) is ever replaced. A kill at any point leaves the old export or nothing at
+``out_dir``; the temp dirs of dead writers are removed by the next export beside it. A run that did not
+finish (no ``last.pt``, or a stage other than ``done``) is exported only with ``allow_unfinished=True``,
+and its manifest then says where it stopped.
 
 The step is written once, in scalar loops (:func:`_step` and the functions it calls, copied verbatim
 into ``controller.py``): ``format="numba"`` compiles it with ``numba.njit`` (cached beside the file), while
@@ -28,13 +48,16 @@ armature on the diagonal.
 
 from __future__ import annotations
 
+import errno
+import functools
+import hashlib
 import importlib.util
 import inspect
 import json
 import math
 import os
+import re
 import shutil
-import tempfile
 import textwrap
 import time
 import uuid
@@ -50,13 +73,15 @@ from ..control.fuzzy_pid import FuzzyGainPID
 from ..control.proposed import FNNController, NoFeedback
 from ..control.registry import CONTROLLERS, EXPORTABLE, PARTS, composed_of
 from ..model.robot import RobotModel
+from ..schema import kill_point
+from .rundir import check_owner, mark_dir
 from .serialization import kind_of
 
 __all__ = ["FORMATS", "EXPORTABLE", "ExportError", "export_controller", "export_run", "load_exported",
            "controller_parameters"]
 
 FORMATS = ("numpy", "numba")
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: sha256 of params.npz and controller.py in the manifest, load() checks the export
 
 # flags[...] of the kernel (int64): what the step computes
 FF_KINDS = {"none": 0, "linear": 1, "tanh": 2}  # flags[0]; flags[1] all_joints, flags[2] output bias
@@ -66,6 +91,7 @@ DEFUZZIFICATIONS = {"singleton": 0, "paper": 1}  # flags[4] of the fuzzy gain-sc
 COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u_fb, RNEA(q, q̇, u_fb)
 # flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on;
 # flags[8]: the FN-GS's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
+INTEGER_ARRAYS = ("flags", "parents", "prismatic", "coordinate")  # int64 in params.npz; the others float64
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
                  "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
                  "R0", "R1", "R2", "P0", "P1", "axis", "mass", "h", "Io", "armature", "gravity", "coordinate",
@@ -294,12 +320,14 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
           centers, widths, scales, rule_gains, pid_gains, fgs_ranges, fgs_scales, fgs_tables, parents, prismatic,
           R0, R1, R2, P0, P1, axis, mass, h, Io, armature, gravity, coordinate, multiplier, offset, body, scratch):
     """One control step: writes u (n) and the new ∫e (n); returns -1, or the index 0-4 of the first input
-    (q, q̇, q_ref, q̇_ref, q̈_ref) that is not finite (then nothing is written).
+    (q, q̇, q_ref, q̇_ref, q̈_ref) that is not finite (then nothing is written), or 5 where a u_j, 6 where a
+    new ∫e_j came out non-finite from finite inputs (then ∫e is not written; u is, but is not to be used).
 
     u = u_FF + C(u_fb), u_fb the FN-GS (``flags[3] = 1``), PID (2) or fuzzy gain-scheduled PID (3) feedback on
     e = q_ref - q, ė = q̇_ref - q̇, C = identity, M̂(q) · or RNEA(q, q̇, ·) by ``flags[5]``; a PID alone adds
     q_ref with ``flags[6]`` (servo mode).
-    ``scratch[j]``: 0-13 memberships, 15 u_fb (then C(u_fb)), 16 the FN-GS's K_i.
+    ``scratch[j]``: 0-13 memberships, 14 the new ∫e_j (written to ``integral`` once all is finite), 15 u_fb
+    (then C(u_fb)), 16 the FN-GS's K_i.
     """
     n = len(q)
     for k in range(n):
@@ -335,9 +363,11 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
             for r in range(9):
                 top = max(top, rule_gains[j][1][r])
             bound = limit * top if math.isfinite(limit) else math.inf
-            integral[j] = _integrate(integral[j], scratch[j][16] * e_p, dt, bound, v, output_limit, limited)
+            scratch[j][14] = _integrate(integral[j], scratch[j][16] * e_p, dt, bound, v, output_limit, limited)
         elif flags[3] != 0:
-            integral[j] = _integrate(integral[j], e_p, dt, limit, v, output_limit, limited)
+            scratch[j][14] = _integrate(integral[j], e_p, dt, limit, v, output_limit, limited)
+        else:
+            scratch[j][14] = integral[j]
     if flags[5] != 0:  # M̂(q) u_fb (at rest, no gravity) or RNEA(q, q̇, u_fb), through q_full = J q + o
         nb = len(parents)
         for b in range(nb):
@@ -359,6 +389,13 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
                          qdd_ref) + scratch[j][15]
         else:
             u[j] = scratch[j][15]
+    for j in range(n):  # finite inputs can still overflow (q = 1e300): such a u is never returned
+        if not math.isfinite(u[j]):
+            return 5
+        if not math.isfinite(scratch[j][14]):
+            return 6
+    for j in range(n):
+        integral[j] = scratch[j][14]
     return -1
 
 
@@ -409,6 +446,150 @@ def _as_controller():
     return registered()
 
 
+class ExportIntegrityError(ValueError):
+    """An export dir that is not as export.py wrote it (one line: the file, the field, found and expected)."""
+
+
+class ExportRuntimeError(ValueError):
+    """A step refused (a non-finite or misshapen input, or a non-finite u or ∫e from finite inputs); the state
+    is left as it was. A real-time loop holds its last safe command (or brakes) and calls ``reset()``."""
+
+
+def _sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def _refuse(path, what, found, expected):
+    raise ExportIntegrityError(f"{path}: {what} is {found}, expected {expected}; refused: the export was edited or "
+                               "damaged after export.py wrote it (export it again)")
+
+
+def _code(manifest_path, table, field, value):
+    """The flag value of the manifest's ``field`` (a name of ``table``)."""
+    if value not in table:
+        _refuse(manifest_path, field, repr(value), f"one of {', '.join(map(repr, table))}")
+    return table[value]
+
+
+def _manifest_flags(manifest_path, m) -> list:
+    """flags[0..8] as the manifest describes the controller (its ffnn, feedback, coupling and options)."""
+    ff, feedback = m.get("ffnn"), _code(manifest_path, FB_KINDS, "feedback", m.get("feedback"))
+    if ff is not None and not isinstance(ff, dict):
+        _refuse(manifest_path, "ffnn", repr(ff), "null or the FF-NN's options")
+    mode_flag = 0
+    if feedback == 1:
+        mode_flag = _code(manifest_path, MEMBERSHIPS, "membership", m.get("membership"))
+    elif feedback == 3:
+        mode_flag = _code(manifest_path, DEFUZZIFICATIONS, "defuzzification", m.get("defuzzification"))
+    return [_code(manifest_path, FF_KINDS, "ffnn.activation", ff.get("activation")) if ff else 0,
+            int(bool(ff and ff.get("all_joints"))), int(bool(ff and ff.get("bias"))), feedback, mode_flag,
+            _code(manifest_path, COUPLINGS, "coupling", m.get("coupling")), int(bool(m.get("position_feedforward"))),
+            int(m.get("output_limit") is not None), int(feedback == 1 and m.get("integral") == "incremental")]
+
+
+def _array_shapes(n, nb, flags, hidden) -> dict:
+    """Every params.npz array's shape for n joints, nb bodies and an FF-NN (flags[0], [1]) of ``hidden`` units."""
+    m = 1 if flags[0] == 0 else (3 * n if flags[1] == 1 else 3)  # the FF-NN's inputs (a 1-wide dummy without one)
+    joint = {"w1": (n, hidden, m), "w2": (n, hidden), "b1": (n, hidden), "b2": (n,), "input_scale": (n, m),
+             "output_scale": (n,), "centers": (n, 2, 3), "widths": (n, 2, 3), "scales": (n, 2), "rule_gains": (n, 3, 9),
+             "pid_gains": (3, n), "fgs_ranges": (4, n), "fgs_scales": (2, n), "fgs_tables": (3, 7, 7)}
+    body = {name: (nb, 9) for name in ("R0", "R1", "R2", "Io")}
+    body.update({name: (nb, 3) for name in ("P0", "P1", "axis", "h")})
+    body.update({name: (nb,) for name in ("parents", "prismatic", "mass", "armature", "coordinate", "multiplier",
+                                          "offset")})
+    return {"flags": (9,), "scalars": (3,), "gravity": (3,), **joint, **body}
+
+
+def _checked_export(directory):
+    """(manifest, arrays) of the export dir, every check of the module docstring passed (else ExportIntegrityError).
+
+    The manifest's hashes hold params.npz and controller.py (this file too, where it is another copy);
+    the manifest's own fields must agree with the parameters they describe.
+    """
+    directory = Path(directory)
+    manifest_path, params_path = directory / "manifest.json", directory / "params.npz"
+    try:
+        m = json.loads(manifest_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ExportIntegrityError(f"{manifest_path} cannot be read as JSON ({type(exc).__name__}: "
+                                   f"{str(exc).splitlines()[0] if str(exc) else ''}); export it again") from None
+    if not isinstance(m, dict) or m.get("format_version") != FORMAT_VERSION:
+        found = m.get("format_version") if isinstance(m, dict) else type(m).__name__
+        _refuse(manifest_path, "format_version", repr(found), f"{FORMAT_VERSION} (this controller.py's)")
+    if m.get("format") not in ("numpy", "numba"):
+        _refuse(manifest_path, "format", repr(m.get("format")), "'numpy' or 'numba'")
+    hashes = m.get("sha256") if isinstance(m.get("sha256"), dict) else {}
+    files = [(params_path, "params.npz"), (directory / "controller.py", "controller.py")]
+    here = globals().get("__file__")  # the code that runs: load(directory) of another copy must be the same code
+    if here and Path(here).resolve() != files[1][0].resolve():
+        files.append((Path(here), "controller.py"))
+    for path, key in files:
+        if not path.is_file():
+            raise ExportIntegrityError(f"{path} is missing; an export dir holds controller.py, params.npz and "
+                                       "manifest.json (export it again)")
+        digest = _sha256(path)
+        if digest != hashes.get(key):
+            _refuse(path, "sha256", digest[:16] + "...", f"{str(hashes.get(key))[:16]}... ({manifest_path}: {key})")
+    try:
+        with np.load(params_path, allow_pickle=False) as data:
+            names = sorted(data.files)
+            arrays = {name: data[name] for name in names}
+    except Exception as exc:  # a damaged zip, an object array (pickle is never loaded)
+        raise ExportIntegrityError(f"{params_path} cannot be read as plain arrays ({type(exc).__name__}: {exc}); "
+                                   "export it again") from None
+    if names != sorted(KERNEL_ARRAYS):
+        _refuse(params_path, "the set of arrays", ", ".join(names), ", ".join(sorted(KERNEL_ARRAYS)))
+    for name in KERNEL_ARRAYS:
+        want = "int64" if name in INTEGER_ARRAYS else "float64"
+        if arrays[name].dtype != np.dtype(want):
+            _refuse(params_path, f"the dtype of {name}", arrays[name].dtype, want)
+    flags, n = arrays["flags"], m.get("dof")
+    if flags.shape != (9,):
+        _refuse(params_path, "the shape of flags", flags.shape, (9,))
+    expected = _manifest_flags(manifest_path, m)
+    for k in range(9):
+        if int(flags[k]) != expected[k]:
+            described = f"feedback {m.get('feedback')!r}, coupling {m.get('coupling')!r}, ffnn {m.get('ffnn')}"
+            _refuse(params_path, f"flags[{k}]", int(flags[k]), f"{expected[k]}, as manifest.json describes the "
+                    f"controller ({described})")
+    held = arrays["output_scale"].shape[0] if arrays["output_scale"].ndim == 1 else None  # (n,): the joints stepped
+    if isinstance(n, bool) or not isinstance(n, int) or n != held:
+        _refuse(manifest_path, "dof", repr(n), f"{held}, the joints params.npz holds (output_scale has shape "
+                f"{arrays['output_scale'].shape})")
+    for field in ("joint_names", "joint_types", "u_units"):
+        if not isinstance(m.get(field), list) or len(m[field]) != n:
+            _refuse(manifest_path, f"the length of {field}", len(m.get(field) or ()), f"dof = {n}")
+    nb = arrays["parents"].shape[0] if arrays["parents"].ndim == 1 else -1
+    hidden = arrays["w2"].shape[1] if arrays["w2"].ndim == 2 and flags[0] != 0 else 1
+    for name, shape in _array_shapes(n, nb, flags, hidden).items():
+        if arrays[name].shape != shape:
+            _refuse(params_path, f"the shape of {name}", arrays[name].shape,
+                    f"{shape} for dof = {n} ({manifest_path}) and {nb} bodies")
+    for name in KERNEL_ARRAYS:  # scalars: below (the integral limit may be inf)
+        a = arrays[name]
+        if name not in (*INTEGER_ARRAYS, "scalars") and not np.isfinite(a).all():
+            k = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+            _refuse(params_path, f"{name}[{', '.join(map(str, k))}]", a[k], "a finite number")
+    dt, limit, output_limit = (float(x) for x in arrays["scalars"])
+    if not (0 < dt < math.inf and limit > 0 and 0 <= output_limit < math.inf):
+        _refuse(params_path, "scalars (dt, integral limit, output limit)", (dt, limit, output_limit),
+                "0 < dt < inf, integral limit > 0 (inf: none), 0 <= output limit < inf")
+    for field, found, want in (("dt", m.get("dt"), dt), ("integral_limit", m.get("integral_limit", math.inf), limit),
+                               ("output_limit", m.get("output_limit") or 0.0, output_limit)):
+        if not isinstance(found, (int, float)) or float(found) != want:
+            _refuse(manifest_path, field, repr(found), f"{want!r}, the value params.npz steps with")
+    parents, body = arrays["parents"], np.arange(nb)
+    for name, ok, allowed in (("parents", (parents >= -1) & (parents < body), "-1 <= parents[i] < i"),
+                              ("prismatic", (arrays["prismatic"] == 0) | (arrays["prismatic"] == 1), "0 or 1"),
+                              ("coordinate", (arrays["coordinate"] >= 0) & (arrays["coordinate"] < n),
+                               f"a joint index 0..{n - 1}")):
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            _refuse(params_path, f"{name}[{i}]", int(arrays[name][i]), allowed)
+    return m, arrays
+
+
 ARGUMENTS = ("q", "qd", "q_ref", "qd_ref", "qdd_ref")
 
 
@@ -418,17 +599,20 @@ class Controller:
     Units: q, q_ref in rad (m for prismatic joints), q̇ in rad/s, q̈_ref in rad/s²; u as
     ``manifest["u_units"]`` (N m or N in torque mode, a position command in rad or m in servo mode).
     Call ``step`` once per control period ``dt`` (s): the integral advances by e dt each call.
+
+    Loading checks the export (``ExportIntegrityError``, see the module docstring). ``step`` raises
+    ``ExportRuntimeError`` (also ``Controller.ExportRuntimeError``) instead of returning a non-finite u:
+    hold the last safe command (or brake), and ``reset()`` before resuming; the state is unchanged.
     """
+
+    ExportIntegrityError, ExportRuntimeError = ExportIntegrityError, ExportRuntimeError
 
     def __init__(self, directory):
         directory = Path(directory)
-        self.manifest = json.loads((directory / "manifest.json").read_text())
-        with np.load(directory / "params.npz") as data:
-            arrays = {name: data[name] for name in KERNEL_ARRAYS}
+        self.manifest, arrays = _checked_export(directory)
         self.format = self.manifest["format"]
-        if self.format not in ("numpy", "numba"):
-            raise ValueError(f"manifest format is {self.format!r}; this controller.py runs numpy or numba")
-        self.dof, self.dt = int(self.manifest["dof"]), float(self.manifest["dt"])
+        self.dof = int(self.manifest["dof"])
+        self.dt = float(arrays["scalars"][0])  # the period the integral advances by (= manifest["dt"], checked)
         self.joint_names = list(self.manifest["joint_names"])
         nb = len(arrays["parents"])
         body, scratch = np.zeros((nb, BODY_COLUMNS)), np.zeros((self.dof, SCRATCH_COLUMNS))
@@ -461,21 +645,40 @@ class Controller:
         return np.array(self._integral, dtype=np.float64)
 
     def step(self, q, qd, q_ref, qd_ref, qdd_ref) -> np.ndarray:
-        """u (n,) for the measured q, q̇ and the reference q_ref, q̇_ref, q̈_ref, each (n,) float64."""
+        """u (n,) for the measured q, q̇ and the reference q_ref, q̇_ref, q̈_ref, each (n,) float64.
+
+        Never a non-finite u: a misshapen or non-finite input, or finite inputs whose u or ∫e overflow
+        (q = 1e300), raise ``ExportRuntimeError`` (one line: the joint, the inputs and ∫e) and leave ∫e as
+        it was. A real-time loop then holds its last safe command (or brakes), and calls ``reset()``
+        before it resumes tracking.
+        """
         values = (q, qd, q_ref, qd_ref, qdd_ref)
         xs = []
         for name, x in zip(ARGUMENTS, values):
             a = np.asarray(x, dtype=np.float64)
             if a.shape != (self.dof,):
-                raise ValueError(f"{name} must have shape ({self.dof},), one value per joint "
-                                 f"{self.joint_names}, got shape {a.shape}")
+                raise ExportRuntimeError(f"{name} must have shape ({self.dof},), one value per joint "
+                                         f"{self.joint_names}, got shape {a.shape}")
             xs.append(a if self.format == "numba" else a.tolist())
         bad = _step(xs[0], xs[1], xs[2], xs[3], xs[4], self._integral, self._u, *self._args)
-        if bad >= 0:
+        if 0 <= bad < 5:
             a = np.asarray(values[bad], dtype=np.float64)
             k = int(np.flatnonzero(~np.isfinite(a))[0])
-            raise ValueError(f"{ARGUMENTS[bad]}[{k}] is {a[k]}; every input must be finite")
+            raise ExportRuntimeError(f"{ARGUMENTS[bad]}[{k}] is {a[k]}; every input must be finite")
+        if bad >= 5:
+            self._refuse_output(bad, values)
         return np.array(self._u, dtype=np.float64)
+
+    def _refuse_output(self, bad, values):
+        u = np.array(self._u, dtype=np.float64)
+        new = np.array([row[14] for row in self._args[-1]], dtype=np.float64)  # the ∫e the step did not keep
+        what, x = ("u", u) if bad == 5 else ("the new integral", new)
+        j = int(np.flatnonzero(~np.isfinite(x))[0])
+        state = "; ".join(f"{name} = [{', '.join(f'{v:.6g}' for v in np.asarray(a, dtype=np.float64))}]"
+                          for name, a in zip((*ARGUMENTS, "integral"), (*values, self.integral)))
+        raise ExportRuntimeError(f"{what}[{j}] (joint {self.joint_names[j]}) came out {x[j]} from finite inputs "
+                                 f"({state}); step refused, state kept: hold the last safe command (or brake) "
+                                 "and reset() before resuming")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -637,39 +840,171 @@ def _runtime_source(manifest: dict) -> str:
            "    u = ctrl.step(q, qd, q_ref, qd_ref, qdd_ref)   # once per control period dt (manifest.json)\n"
            "    ctrl.reset()                              # zero the integral state\n\n"
            f"Joints: {', '.join(manifest['joint_names'])}; dt = {manifest['dt']} s; "
-           f"u in {', '.join(sorted(set(manifest['u_units'])))}.\n"
+           f"u in {', '.join(sorted(set(manifest['u_units'])))}.\n\n"
+           "load() checks the export and raises ExportIntegrityError (one line: the file, the field, the value\n"
+           "found and the one expected) for a params.npz or controller.py whose SHA-256 is not the manifest's, a\n"
+           "manifest that disagrees with the parameters (dof, dt, limits, flags), an array of the wrong name,\n"
+           "shape or dtype, a non-finite parameter or an index out of range.\n\n"
+           "step() never returns a non-finite u: for a non-finite input, or finite inputs whose u or integral\n"
+           "overflow, it raises ExportRuntimeError (a ValueError) and keeps the integral as it was. The loop\n"
+           "then holds its last safe command (or brakes), and calls reset() before it resumes tracking.\n"
            '"""\n')
+    return doc + _runtime_body()
+
+
+@functools.lru_cache(maxsize=1)
+def _runtime_body() -> str:
+    """The imports, constants and code of controller.py, the same for every export (inspect parses this
+    module once per object: done once per process)."""
     constants = "\n".join(textwrap.fill(f"{name} = {globals()[name]!r}", 120, subsequent_indent="    ")
-                          for name in ("KERNEL_ARRAYS", "BODY_COLUMNS", "SCRATCH_COLUMNS", "ARGUMENTS", "KERNELS"))
-    parts = [doc + "\nimport json\nimport math\nimport time\nfrom pathlib import Path\n\nimport numpy as np\n\n"
-             + constants + "\n_COMPILED = [False]"]
+                          for name in ("FORMAT_VERSION", "INTEGER_ARRAYS", "KERNEL_ARRAYS", "BODY_COLUMNS",
+                                       "SCRATCH_COLUMNS", "FF_KINDS", "FB_KINDS", "MEMBERSHIPS", "DEFUZZIFICATIONS",
+                                       "COUPLINGS", "ARGUMENTS", "KERNELS"))
+    parts = ["\nimport hashlib\nimport json\nimport math\nimport time\nfrom pathlib import Path\n\n"
+             "import numpy as np\n\n" + constants + "\n_COMPILED = [False]"]
     for fn in (_rnea, _ffnn, _log_membership, _fngs, _fgs_pid, _integrate, _step, _compile_kernels, _as_controller,
-               Controller):
+               ExportIntegrityError, ExportRuntimeError, _sha256, _refuse, _code, _manifest_flags, _array_shapes,
+               _checked_export, Controller):
         parts.append(inspect.getsource(fn).rstrip())
     parts.append(textwrap.dedent('''\
         def load(directory=None) -> Controller:
-            """The controller exported to ``directory`` (default: this file's directory)."""
+            """The controller exported to ``directory`` (default: this file's directory); checks it first."""
             return Controller(Path(__file__).resolve().parent if directory is None else directory)'''))
     return "\n\n\n".join(parts) + "\n"
 
 
+# -- writing the export dir: a temp dir beside it, renamed into place ------------------------------------
+EXPORT_FILES = ("controller.py", "params.npz", "manifest.json", "__pycache__")  # what an export dir holds
+AT_FDCWD, RENAME_NOREPLACE, RENAME_EXCHANGE = -100, 1, 2  # renameat2(2), Linux 3.15+
+
+
+def _not_an_export(path: Path) -> str | None:
+    """Why ``path`` is not an export dir that overwrite=true may replace (None: it is one)."""
+    from .rundir import MARKER
+
+    if path.is_symlink() or not path.is_dir():
+        return "is a symbolic link" if path.is_symlink() else "is not a directory"
+    try:
+        owner = json.loads((path / MARKER).read_text()).get("script", "?") if (path / MARKER).exists() else "export"
+    except (OSError, ValueError, AttributeError):
+        owner = "?"
+    if owner != "export":
+        return f"is marked as {owner}.py's by its {MARKER}"
+    try:
+        manifest = json.loads((path / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return "holds no readable manifest.json"
+    if not isinstance(manifest, dict) or not {"format_version", "format", "controller"} <= manifest.keys():
+        return "has a manifest.json that export.py did not write"
+    other = sorted(p.name for p in path.iterdir() if p.name not in EXPORT_FILES and not p.name.startswith("."))
+    if other:
+        return f"also holds {', '.join(other[:3])}{' ...' if len(other) > 3 else ''}, which an export does not write"
+    return None
+
+
 def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists():
+    """The early check (before any work); the rename decides again (:func:`_place`)."""
+    if os.path.lexists(out_dir):
         if not overwrite:
             raise ExportError(f"export dir {out_dir} already exists; choose another out= or pass overwrite=true")
-        if not (out_dir / "manifest.json").is_file():
-            raise ExportError(f"{out_dir} exists and is not an export dir (no manifest.json); overwrite=true "
-                              "replaces only a previous export")
+        why = _not_an_export(out_dir)
+        if why:
+            raise ExportError(f"{out_dir} exists and is not an export dir (it {why}); overwrite=true replaces only "
+                              "a previous export")
+
+
+def _temp_dir(out_dir: Path) -> Path:
+    """A fresh ``.<name>.export-<pid>-<hex>`` beside ``out_dir``, once those of dead writers are removed (a pid
+    not running on this machine: a kill -9 left it; a live writer's, or one whose pid was reused, is left)."""
+    ours = re.compile(rf"\.{re.escape(out_dir.name)}\.export-(\d+)-[0-9a-f]{{8}}")
+    for stale in out_dir.parent.iterdir():
+        match = ours.fullmatch(stale.name)
+        if match is None:
+            continue
+        try:
+            os.kill(int(match.group(1)), 0)
+        except ProcessLookupError:  # its writer is gone (killed): nothing will finish it
+            shutil.rmtree(stale, ignore_errors=True)
+        except PermissionError:  # alive, another user's
+            pass
+    tmp = out_dir.with_name(f".{out_dir.name}.export-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    return tmp
+
+
+def _renameat2(src: Path, dst: Path, flag: int) -> bool:
+    """renameat2(src, dst, flag): True when done, False where libc, kernel or file system lack it (OSError else)."""
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # not Linux, or glibc < 2.28
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(AT_FDCWD, os.fsencode(src), AT_FDCWD, os.fsencode(dst), flag) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(src), None, str(dst))
+
+
+def _place(tmp: Path, out_dir: Path, overwrite: bool) -> None:
+    """Rename the finished export ``tmp`` to ``out_dir``; "exists / overwrite" is decided by the rename itself.
+
+    Without overwrite: ``RENAME_NOREPLACE`` (fallback ``os.rename``, which fails onto a non-empty dir), so
+    of two exports racing for one dir exactly one lands. With overwrite: ``RENAME_EXCHANGE`` swaps old and
+    new in one step (fallback: two renames, with an instant without either); what was swapped out is then
+    checked to be an export (else swapped back and refused) and only then removed.
+    """
+    kill_point("export:before_rename")
+    if not (overwrite and os.path.lexists(out_dir)):
+        try:
+            if not _renameat2(tmp, out_dir, RENAME_NOREPLACE):
+                if os.path.lexists(out_dir):
+                    raise FileExistsError(errno.EEXIST, "exists", str(out_dir))
+                os.rename(tmp, out_dir)
+            return
+        except OSError as exc:
+            if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR):
+                raise
+            if not overwrite:
+                raise ExportError(f"export dir {out_dir} already exists (another export wrote it while this one "
+                                  "ran); choose another out= or pass overwrite=true") from None
+    why = _not_an_export(out_dir)  # overwrite: it exists (or appeared meanwhile)
+    if why:
+        raise ExportError(f"{out_dir} exists and is not an export dir (it {why}); overwrite=true replaces only a "
+                          "previous export")
+    if _renameat2(tmp, out_dir, RENAME_EXCHANGE):  # tmp now holds what out_dir held
+        why = _not_an_export(tmp)
+        if why:  # replaced by something else between the check and the swap: put it back
+            _renameat2(tmp, out_dir, RENAME_EXCHANGE)
+            raise ExportError(f"{out_dir} changed while exporting and is no longer an export dir (it {why}); "
+                              "left as it is")
+        old = tmp
+    else:
+        old = out_dir.with_name(f".{out_dir.name}.export-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        os.rename(out_dir, old)
+        os.rename(tmp, out_dir)
+    kill_point("export:after_rename")
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_manifest(directory: Path, manifest: dict) -> None:
+    (directory / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
 
 
 def export_controller(controller, nominal: RobotModel, mode: str, out_dir, format: str = "numpy", *,
-                      name: str | None = None, overwrite: bool = False, source: str = "in-memory") -> Path:
+                      name: str | None = None, overwrite: bool = False, source: str = "in-memory",
+                      unfinished: str | None = None) -> Path:
     """Write ``controller`` as a self-contained export dir (module docstring) and return its path.
 
-    ``name``: the registry name recorded in the manifest (default: the detected kind). The directory is
-    written beside ``out_dir`` and renamed into place (atomic); an existing ``out_dir`` is refused
-    unless ``overwrite`` (then only a previous export is replaced). ``format="numba"`` compiles the step
-    once into the directory's numba cache; ``manifest["compile_s"]`` is how long that took.
+    ``name``: the registry name recorded in the manifest (default: the detected kind); ``unfinished``: where
+    the run it comes from stopped (recorded as the manifest's ``unfinished``). The directory is written beside
+    ``out_dir``, loaded back through its own ``load()`` (every check of the runtime) and renamed into place;
+    an existing ``out_dir`` is refused unless ``overwrite`` (then only a previous export is replaced), decided
+    at the rename (:func:`_place`). ``format="numba"`` compiles the step once into the directory's numba
+    cache; ``manifest["compile_s"]`` is how long that took.
     """
     if format not in FORMATS:
         raise ExportError(f'unknown export format "{format}"; choose one of {", ".join(FORMATS)}')
@@ -686,26 +1021,28 @@ def export_controller(controller, nominal: RobotModel, mode: str, out_dir, forma
                 "joint_types": list(nominal.joint_types), "dt": float(arrays["scalars"][0]),
                 "u_units": _u_units(nominal, mode), "robot": nominal.fingerprint(), "fnn_torch_version": __version__,
                 "source": str(source), "numpy_version": np.__version__}
+    if unfinished:
+        manifest["unfinished"] = str(unfinished)
+    if format == "numba":
+        import numba
+
+        manifest["numba_version"] = numba.__version__
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    kill_point("export:start")
+    tmp = _temp_dir(out_dir)
     try:
         np.savez(tmp / "params.npz", **arrays)
-        if format == "numba":
-            import numba
-
-            manifest["numba_version"] = numba.__version__
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        kill_point("export:params")
         (tmp / "controller.py").write_text(_runtime_source(manifest))
-        if format == "numba":  # compile now, into tmp/__pycache__ (the cache survives the rename)
-            manifest["compile_s"] = round(load_exported(tmp).compile_s, 3)
-            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-        if out_dir.exists():  # overwrite: swap, then delete the old export
-            old = out_dir.with_name(f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}")
-            os.rename(out_dir, old)
-            os.rename(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out_dir)
+        manifest["sha256"] = {f: hashlib.sha256((tmp / f).read_bytes()).hexdigest()
+                              for f in ("params.npz", "controller.py")}
+        _write_manifest(tmp, manifest)
+        ctrl = load_exported(tmp)  # the export checks itself as the robot will; numba: compiles into tmp/__pycache__
+        if format == "numba":
+            manifest["compile_s"] = round(ctrl.compile_s, 3)
+            _write_manifest(tmp, manifest)
+        mark_dir(tmp, "export")  # which script made the dir (fnn_torch.run.rundir): the others refuse it
+        _place(tmp, out_dir, overwrite)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -717,7 +1054,8 @@ def load_exported(directory):
 
     The module is imported under the name ``controller``, as ``import controller`` on the robot does:
     numba's cache records the module name its kernels were compiled in. A module of that name
-    already in ``sys.modules`` is put back afterwards.
+    already in ``sys.modules`` is put back afterwards. The runtime's ``ExportIntegrityError`` (load()'s
+    checks) is raised as an :class:`ExportError` with the same one-line message.
     """
     import sys
 
@@ -731,7 +1069,11 @@ def load_exported(directory):
     sys.modules["controller"] = module
     try:
         spec.loader.exec_module(module)
-        return module.load(directory)
+        integrity = getattr(module, "ExportIntegrityError", ())  # an export of format 1 has none
+        try:
+            return module.load(directory)
+        except integrity as exc:
+            raise ExportError(str(exc)) from None
     finally:
         if previous is None:
             sys.modules.pop("controller", None)
@@ -740,14 +1082,17 @@ def load_exported(directory):
 
 
 def export_run(run_dir, format: str = "numpy", controller: str | None = None, out_dir=None, *,
-               overwrite: bool = False) -> Path:
+               overwrite: bool = False, allow_unfinished: bool = False) -> Path:
     """Export a controller of a train.py run: its main one by default, or ``controller`` (fnn, ffnn_pid, pid,
     ffnn), rebuilt from ``<run_dir>/.hydra/config.yaml`` and ``checkpoints/`` as evaluate.py rebuilds it.
 
-    Default ``out_dir``: ``outputs/export/<run dir name>-<controller>-<format>``.
+    Default ``out_dir``: ``outputs/export/<run dir name>-<controller>-<format>``. A run that did not finish
+    (no ``last.pt``, or its stage is not ``done``: evaluate.py's ``run_status``) is refused unless
+    ``allow_unfinished``; then the manifest's ``unfinished`` says where it stopped.
     """
     from .checkpoint import CheckpointError
     from .config import validate
+    from .evaluate import run_status
     from .rundir import RUN_SECTIONS, load_controllers, read_run_dir, run_experiment
 
     if format not in FORMATS:
@@ -761,11 +1106,17 @@ def export_run(run_dir, format: str = "numpy", controller: str | None = None, ou
         why = f"({CONTROLLERS[name].export}) is not exported yet" if name in CONTROLLERS else "is unknown"
         raise ExportError(f"controller {name!r} {why}; exportable: {', '.join(EXPORTABLE)}")
     out_dir = Path(out_dir) if out_dir else Path("outputs") / "export" / f"{run_dir.name}-{name}-{format}"
+    check_owner(out_dir, "export", key="out")  # not the working dir, the source tree nor another script's dir
     _check_out_dir(out_dir, overwrite)
     exp = run_experiment(train_cfg, "float64", "cpu")
+    status = run_status(ckpt_dir, exp)  # "unfinished (stage main, epoch 3)", or None
+    unfinished = status[len("unfinished ("):-1] if status else None
+    if unfinished and not allow_unfinished:
+        raise ExportError(f"run {run_dir} is unfinished ({unfinished}): its controller is not the trained one; "
+                          "finish it (train.py ... resume=true) or pass allow_unfinished=true to export it as it is")
     found = load_controllers(ckpt_dir, exp, require_main=False)
     if name not in found:
         raise CheckpointError(f"{ckpt_dir} lacks the checkpoints of controller {name!r} (did the run stop before "
                               f"saving them?); this run has {', '.join(k for k in found if k in EXPORTABLE)}")
     return export_controller(found[name], exp.nominal, exp.plant.mode, out_dir, format, name=name,
-                             overwrite=overwrite, source=str(run_dir.resolve()))
+                             overwrite=overwrite, source=str(run_dir.resolve()), unfinished=unfinished)

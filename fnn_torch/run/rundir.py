@@ -10,27 +10,41 @@ Layout: ``.hydra/`` (the config as composed), ``checkpoints/`` (``ffnn.pt``, ``f
 - **Resume as itself:** ``resume=true`` refuses a config that differs from the one in
   ``last.pt`` except in :data:`~fnn_torch.run.config.RESUMABLE_KEYS`, and shows the difference.
 - Orphaned temp files of a killed checkpoint write are removed when the run is opened.
+
+**Every script owns its directory** (issue 23). Each output dir (a train run, an evaluation, an
+identification, an export) holds :data:`MARKER`, ``{"script": ..., "version": ..., "created": ...}``,
+written atomically when the script claims the dir (:func:`claim_dir`, from
+:func:`fnn_torch.run.cli.checked_config`), before any work. A script refuses, in one line naming the
+owner, a non-empty dir that another script made (a dir made before markers is known by its layout:
+:func:`legacy_owner`) or that no script made; the working directory; the source tree; and a name
+taken from a config key that is not a plain name (:func:`check_dir_names`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime
 import fcntl
+import json
 import os
+import re
 import shutil
 from pathlib import Path
 
+import tomllib
+import yaml
 from omegaconf import OmegaConf
 
 from ..control.registry import CONTROLLERS, TUNED_BASELINES, compared_controllers, controller_spec
-from ..schema import ConfigError
-from .checkpoint import CheckpointError, load_checkpoint, load_controller, remove_orphans, save_checkpoint
-from .config import upgrade_config
+from ..schema import ConfigError, kill_point
+from .checkpoint import CheckpointError, _create_temp, load_checkpoint, load_controller, remove_orphans, save_checkpoint
+from .config import robot_dir_name, upgrade_config
 from .experiment import build_experiment
 from .serialization import controller_to_dict
 
 __all__ = ["RunDirError", "RunDir", "STAGES", "config_diff", "removed_if_left_empty", "read_run_dir",
-           "load_controllers", "RUN_SECTIONS", "run_experiment"]
+           "load_controllers", "RUN_SECTIONS", "run_experiment", "MARKER", "SCRIPTS", "claim_dir", "check_owner",
+           "mark_dir", "legacy_owner", "check_dir_name", "check_dir_names", "clear_outputs"]
 
 # a run's stages in order (last.pt says which one it is in): stage 1, stage 2, each tuned baseline, the evaluation
 STAGES = ("ffnn", "main", *(CONTROLLERS[name].checkpoint for name in TUNED_BASELINES), "eval", "done")
@@ -148,24 +162,229 @@ class RunDir:
         return load_controller(self.ckpt / f"{name}.pt", kind=kind, robot=self.fingerprint, dof=dof)
 
 
+# -- who owns a directory: every script's output dir (issue 23) -----------------------------------------
+MARKER = ".fnn_torch.json"  # {"script": "train", "version": "0.1.0", "created": "<ISO 8601 time>"}
+SCRIPTS = ("train", "evaluate", "identify", "export")
+# A dir made before markers, by what it holds (the first match names its script). report.md is an
+# evaluation's only after identification.json ruled out an identification (which writes one too).
+_LAYOUTS = (("export", "manifest.json"), ("identify", "identification.json"), ("train", "checkpoints"),
+            ("train", "eval.md"), ("evaluate", "report.md"), ("evaluate", "metrics.json"), ("evaluate", "metrics.csv"))
+_CONFIG_KEYS = (("train", "trainer"), ("identify", "identify"), ("evaluate", "run_dir"), ("evaluate", "runs"))
+_NOT_OUTPUT = {".lock", MARKER}  # a dir holding only these (and orphaned temp files) is a new one
+# What an unfinished output of a script consists of, the file that marks it complete first: removed
+# (clear_outputs) before the script writes again, so a kill never leaves a mix of two outputs.
+UNFINISHED = {"evaluate": ("report.md", "metrics.json", "metrics.csv", "figures", "tb", ".hydra")}
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9._-]+")
+_ROBOT_DIR_KEY = re.compile(r"\$\{robot_dir:\$\{([\w.]+)\}\}")  # ${robot_dir:${robot.name}}
+_KEY = re.compile(r"\$\{([A-Za-z_][\w.]*)\}")  # ${experiment_name}, ${seed}; not ${now:...}
+_PACKAGE = Path(__file__).resolve().parents[1]  # the fnn_torch package dir (editable install: in the repo)
+
+_CLAIMED_HERE: set[Path] = set()  # new dirs this process claimed (their marker goes if the run writes nothing)
+
+
+def check_dir_name(key: str, value, name: str | None = None, instead: str = "hydra.run.dir=<dir>") -> None:
+    """A config value that becomes a directory's name (``name``: the name it gives, default ``str(value)``)
+    is a plain name: letters, digits, ``.``, ``_``, ``-``, not ``.`` and no ``..``; else a one-line ConfigError."""
+    name = str(value) if name is None else name
+    if not _PLAIN_NAME.fullmatch(name) or name == "." or ".." in name:
+        shown = repr(value) if name == str(value) else f"{value!r} (the directory's name: {name!r})"
+        raise ConfigError(f"config key {key} is {shown}, which names an output directory; allowed: letters, digits, "
+                          f"'.', '_' and '-', not '..' (or give the directory yourself: {instead})")
+
+
+def _lookup(cfg: dict, key: str):
+    for part in key.split("."):
+        if not isinstance(cfg, dict) or part not in cfg:
+            return None
+        cfg = cfg[part]
+    return cfg
+
+
+def check_dir_names(cfg: dict, template: str, instead: str = "hydra.run.dir=<dir>") -> None:
+    """Every config value that ``template`` (hydra.run.dir as written, before interpolation) puts into a
+    directory name passes :func:`check_dir_name`: no value moves a templated run dir out of ``outputs/``
+    (``experiment_name=../../..``), nor into a dir of another name. ``hydra.*`` values are Hydra's own."""
+    for key in _ROBOT_DIR_KEY.findall(template):
+        value = _lookup(cfg, key)
+        if value is not None:
+            check_dir_name(key, value, robot_dir_name(str(value)), instead)
+    for key in _KEY.findall(_ROBOT_DIR_KEY.sub("", template)):
+        value = _lookup(cfg, key)
+        if not key.startswith("hydra.") and value is not None:
+            check_dir_name(key, value, instead=instead)
+
+
+def _our_pyproject(path: Path) -> bool:
+    try:
+        return tomllib.loads(path.read_text()).get("project", {}).get("name") in ("fnn_torch", "fnn-torch")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, AttributeError):
+        return False
+
+
+def _check_not_source(path: Path, key: str, script: str) -> None:
+    """Refuse the working directory and the source tree (the package dir, what is in it and every dir above it)."""
+    real, default = Path(os.path.realpath(path)), "leave it out for a new dir under outputs/"
+    if real == Path(os.path.realpath(os.getcwd())):
+        raise RunDirError(f"{key} {path} is the working directory; {script}.py writes into a directory of its own "
+                          f"({default})")
+    if real == _PACKAGE or _PACKAGE in real.parents:
+        raise RunDirError(f"{key} {path} is inside the fnn_torch package {_PACKAGE}; choose a directory outside the "
+                          f"source tree ({default})")
+    if real in _PACKAGE.parents or (real / "fnn_torch" / "__init__.py").is_file() or _our_pyproject(
+            real / "pyproject.toml"):
+        raise RunDirError(f"{key} {path} holds the fnn_torch source tree; choose a directory of its own ({default})")
+
+
+def legacy_owner(path: Path) -> tuple[str, str] | None:
+    """(script, what shows it) of a dir made before markers, by its layout; None where nothing matches."""
+    path = Path(path)
+    for script, name in _LAYOUTS:
+        if (path / name).exists():
+            return script, f"it holds {name}{'/' if (path / name).is_dir() else ''}"
+    config = path / ".hydra" / "config.yaml"
+    if config.is_file():
+        try:
+            keys = yaml.safe_load(config.read_text())
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            return None
+        for script, key in _CONFIG_KEYS:
+            if isinstance(keys, dict) and key in keys:
+                return script, f"its .hydra/config.yaml has {key}"
+    return None
+
+
+def _owner(path: Path, key: str) -> tuple[str | None, str | None]:
+    """(script, how it is known) of an existing dir: (None, None) for an empty one, (None, what it holds) for
+    a non-empty one that no script made."""
+    marker = path / MARKER
+    if marker.is_file():
+        try:
+            script = json.loads(marker.read_text()).get("script")
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            script = None
+        if not isinstance(script, str):
+            raise RunDirError(f"{key} {path} has a {MARKER} that does not name its script (edited or not written by "
+                              "fnn_torch); choose another directory")
+        return script, f"its {MARKER}"
+    held = sorted(p.name for p in path.iterdir() if p.name not in _NOT_OUTPUT and not _orphaned_temp(p))
+    if not held:
+        return None, None
+    return legacy_owner(path) or (None, ", ".join(held[:3]) + (", ..." if len(held) > 3 else ""))
+
+
+def _orphaned_temp(p: Path) -> bool:
+    return p.name.startswith(".") and p.name.endswith(".tmp") and p.is_file()
+
+
+def check_owner(path, script: str, key: str = "hydra.run.dir") -> str | None:
+    """Whether ``script`` may write its outputs into ``path``: its own dir (returns ``script``) or a new or empty
+    one (returns None). Refused in one line (RunDirError): the working directory, the source tree, a dir
+    another script made (named) and a non-empty dir no script made. ``key`` names the setting in messages."""
+    path = Path(os.path.abspath(path))
+    _check_not_source(path, key, script)
+    if not path.exists():
+        return None
+    if not path.is_dir():
+        raise RunDirError(f"{key} {path} is a file, not a directory; choose another {key}")
+    owner, how = _owner(path, key)
+    if owner == script or (owner, how) == (None, None):
+        return owner
+    mine = f"{script}.py writes only into a new or empty directory or one it made itself; choose another {key}"
+    if owner is None:
+        raise RunDirError(f"{key} {path} is not empty and no fnn_torch script made it (it holds {how}); {mine}")
+    raise RunDirError(f"{key} {path} belongs to {owner}.py ({how}); {mine}")
+
+
+def mark_dir(path, script: str) -> bool:
+    """Write ``path``/:data:`MARKER` naming ``script`` unless the dir has one; True if written here.
+
+    Atomic and exclusive: the content goes to a temp file that is then hard-linked to the marker's name,
+    so a kill leaves no half-written marker and of two claims at once exactly one writes it.
+    """
+    from .. import __version__
+
+    path = Path(path)
+    text = json.dumps({"script": script, "version": __version__,
+                       "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}) + "\n"
+    tmp, fd = _create_temp(path / MARKER)  # mode 0o666 less the umask, as any file the process writes
+    try:
+        os.write(fd, text.encode())
+        os.fsync(fd)
+        os.close(fd)
+        fd = None
+        try:
+            os.link(tmp, path / MARKER)
+        except FileExistsError:
+            return False
+        return True
+    finally:
+        if fd is not None:
+            os.close(fd)
+        os.unlink(tmp)
+
+
+def claim_dir(path, script: str, key: str = "hydra.run.dir") -> None:
+    """``path`` as ``script``'s output dir: checked by :func:`check_owner`, made, and marked as ``script``'s
+    (a dir of its own made before markers gets its marker now). Called before any work."""
+    path = Path(os.path.abspath(path))
+    owner = check_owner(path, script, key)
+    path.mkdir(parents=True, exist_ok=True)
+    if not (path / MARKER).is_file():
+        if mark_dir(path, script):
+            if owner is None:
+                _CLAIMED_HERE.add(path)
+        else:  # another process claimed it in between
+            check_owner(path, script, key)
+    kill_point(f"{script}:claimed")
+
+
+def clear_outputs(path, script: str) -> None:
+    """Remove what an earlier run of ``script`` left in ``path`` (:data:`UNFINISHED`, the file that marks it
+    complete first) and orphaned temp files ``.*.tmp``: a kill from here on leaves no output, never a mix of
+    an old and a new one. The caller holds the dir's lock."""
+    path = Path(path)
+    for name in UNFINISHED[script]:
+        target = path / name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        elif target.exists() or target.is_symlink():
+            target.unlink()
+    for p in path.iterdir():
+        if _orphaned_temp(p):
+            p.unlink()
+    kill_point(f"{script}:cleared")
+
+
 @contextlib.contextmanager
 def removed_if_left_empty(path: Path, top: Path | None = None):
     """On an exception, remove ``path`` (and its parents up to ``top``, the working directory by default)
-    if the failed run left nothing in it but its lock: a refused start leaves no empty directories."""
-    path, top = Path(path).absolute(), Path(top or os.getcwd()).absolute()
+    if the failed run left nothing in it but its lock and the marker of its claim: a refused start leaves no
+    empty directories. ``path`` may be the run dir as Hydra made it (``a/b-../c``): the dirs of each of its
+    names are removed, ``..`` included. Never ``top`` itself, nor a dir above it."""
+    lexical, top = Path(path).absolute(), Path(top or os.getcwd()).absolute()
     try:
         yield
     except BaseException:
         with contextlib.suppress(OSError):
-            ours = {".lock"} if path in _LOCKED_HERE else set()
-            if path.is_dir() and {p.name for p in path.iterdir()} <= ours:
-                (path / ".lock").unlink(missing_ok=True)
-                path.rmdir()
-                path = path.parent  # the parents Hydra made for it, inside the working directory
-                while path != top and top in path.parents and not any(path.iterdir()):
-                    path.rmdir()
-                    path = path.parent
+            _remove_if_empty(lexical, top)
         raise
+
+
+def _remove_if_empty(lexical: Path, top: Path) -> None:
+    path = Path(os.path.abspath(lexical))
+    if path in _CLAIMED_HERE and path.is_dir() and {p.name for p in path.iterdir()} <= _NOT_OUTPUT:
+        (path / MARKER).unlink(missing_ok=True)  # the claim of a run that wrote nothing
+        _CLAIMED_HERE.discard(path)
+    ours = {".lock"} if path in _LOCKED_HERE else set()
+    if path == top or path in top.parents or not path.is_dir() or not {p.name for p in path.iterdir()} <= ours:
+        return
+    (path / ".lock").unlink(missing_ok=True)
+    path.rmdir()
+    for parent in lexical.parents:  # the parents Hydra made for it, inside the working directory
+        parent = Path(os.path.abspath(parent))
+        if top in parent.parents:
+            with contextlib.suppress(OSError):  # not empty
+                parent.rmdir()
 
 
 # -- reading a finished (or stopped) run: evaluate.py and export.py ---------------------------------

@@ -30,6 +30,8 @@ logs:                   # how the logs are differentiated (Savitzky-Golay) and s
   held_out: 0.2         # the last fraction of each run, kept out of the fit (the held-out RMSE)
   input_delay: 0.5      # samples: the logged input acts this much later (0.5 = zero-order hold; add the robot's latency)
   exclude_saturated: true  # drop samples where the actuator sat at its limit (no inverse model there)
+  resample: false       # a run at another period than timing.train.control_dt: refused (false), resampled linearly (true)
+  mode: null            # torque or servo (what u is) for logs that declare none (CSV '# mode: servo'); null: the file says
 
 hydra:
   output_subdir: null   # train.py writes .hydra/ itself, after the run dir's checks

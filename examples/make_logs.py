@@ -5,7 +5,9 @@ A stand-in for a real arm's logger: the arm of ``--robot`` on the plant of ``--p
 ``--friction-scale`` (so the "true" arm differs from its URDF, as a real one does), with encoder
 noise of ``--noise-deg`` degrees. Each run is a PID (servo mode, position feed-forward) or a
 computed-torque controller on the URDF's own model (torque mode) tracking a random smooth
-reference, logged at the control period: t, the measured q, the commands u.
+reference, logged at the control period (``timing.train.control_dt``): t, the measured q, the commands
+u, and the mode the file declares (``# mode: servo`` or ``torque``: what u is), which ``train.py data=``
+and ``identify.py data=`` check against their ``plant.mode``.
 
     python examples/make_logs.py --robot one_link --out logs/one_link           # 3 runs of 12 s, CSV
     python examples/make_logs.py --robot two_link --plant torque --inertia-scale 1.2 --friction-scale 1.3 \\
@@ -75,8 +77,10 @@ def main(argv=None) -> None:
         ref = make_reference("random_smooth", t, batch=1, dof=n, amplitude=args.amplitude, bandwidth=args.bandwidth,
                              n_components=6, seed=seed)
         log = record_log(plant, ctrl, ref, dt=dt / 2, control_dt=dt, seed=seed)
-        path = write_log(out / f"run{k}.{args.format}", log["t"], log["q"], log["u"], joints=exp.nominal.joint_names)
-        print(f"{path}: {log['t'].shape[0]} samples at {dt * 1e3:g} ms, peak |u| {float(log['u'].abs().max()):.3g}")
+        path = write_log(out / f"run{k}.{args.format}", log["t"], log["q"], log["u"], joints=exp.nominal.joint_names,
+                         mode=log["mode"])  # declared in the file: identify.py and train.py check it against plant=
+        print(f"{path}: {log['t'].shape[0]} samples at {dt * 1e3:g} ms, {log['mode']} mode, "
+              f"peak |u| {float(log['u'].abs().max()):.3g}")
 
 
 if __name__ == "__main__":

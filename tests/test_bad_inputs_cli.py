@@ -171,7 +171,7 @@ CLI_CASES = [
     ("evaluate.py", ["run_dir=/nonexistent/run"], "/nonexistent/run"),
     ("evaluate.py", ["+bogus=1"], "config key bogus is unknown; keys: run_dir, checkpoint, runs,"),
     ("identify.py", ["data=/nonexistent/logs", "+bogus=1"],
-     "config key bogus is unknown; keys: data, truth, num_threads, robot, plant, logs, identify"),
+     "config key bogus is unknown; keys: data, truth, num_threads, robot, plant, logs, timing, identify"),
 ]
 if not __import__("torch").cuda.is_available():
     CLI_CASES.append(("train.py", ["trainer=smoke", "device=cuda"], "CUDA is not available"))

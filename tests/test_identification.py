@@ -108,7 +108,8 @@ def simulate_logs(truth, prior, mode: str, directory: Path, runs: range, suffix:
     for k in runs:
         log = record_log(plant, controller(prior, mode), exciting_reference(SECONDS, k), dt=dt, control_dt=DT,
                          seed=1 + k)
-        write_log(directory / f"run{k}.{suffix}", log["t"], log["q"], log["u"], joints=prior.joint_names)
+        write_log(directory / f"run{k}.{suffix}", log["t"], log["q"], log["u"], joints=prior.joint_names,
+                  mode=log["mode"])
     return load_logs(directory, joints=prior.joint_names)
 
 
@@ -149,6 +150,37 @@ def test_regressor_times_parameters_is_the_rnea_plus_friction(name, law):
     tau = dynamics.inverse_dynamics(robot, q, qd, qdd) + friction_torque(
         law, qd, FrictionParams(a.viscous, a.coulomb, a.static, 0.02, 0.05))
     assert torch.allclose(Y @ pi, tau, rtol=0, atol=1e-10 * float(tau.abs().max()))
+
+
+@pytest.mark.parametrize("name", ["two_link", "puma560"])
+def test_regressor_at_rest_is_the_mass_matrix_times_qdd(name):
+    """``qd=None``: the regressor of M(q) q̈ alone (design's second part), against the CRBA's M q̈."""
+    robot = load_robot(name)
+    q, _, qdd = states(robot, 40, seed=2)
+    law = ("viscous", "stribeck")
+    Y = ident.regressor(robot, q, None, qdd, law, 0.02, 0.05)
+    pi = ident.standard_parameters(robot, law)
+    want = (dynamics.mass_matrix(robot, q) @ qdd[..., None])[..., 0]
+    assert torch.allclose(Y @ pi, want, rtol=0, atol=1e-10 * float(want.abs().max()))
+
+
+def test_identifiability_covariance_equals_the_lag_sum():
+    """The Bartlett-weighted covariance by moving sums equals Newey-West's sum over lags, written out."""
+    g = torch.Generator().manual_seed(4)
+    for N, lags in ((400, 25), (20, 40)):
+        A = torch.randn(2 * N, 6, generator=g, dtype=torch.float64)
+        A[:, 5] = A[:, 4]  # a direction the data do not see
+        r = torch.cumsum(torch.randn(2 * N, generator=g, dtype=torch.float64), 0)  # correlated in time
+        U, S, Vh = torch.linalg.svd(A, full_matrices=False)
+        D = S > 1e-10 * S[0]
+        h = (((U[:, D] * r[:, None]).reshape(-1, 2, int(D.sum())).sum(1) / S[D]) @ Vh[D]).T  # (P, N)
+        want = h @ h.T
+        for lag in range(1, min(lags, N - 1) + 1):
+            c = h[:, :-lag] @ h[:, lag:].T
+            want = want + (1 - lag / (lags + 1)) * (c + c.T)
+        rel, _, cov = ident._relative_std(A, torch.linalg.qr(A, mode="r").R, r, 2, lags)
+        assert torch.allclose(cov, want, rtol=0, atol=1e-12 * float(want.abs().max()))
+        assert bool(torch.isinf(rel[4:]).all()) and bool(torch.isfinite(rel[:4]).all())
 
 
 def test_acceleration_kernel_reproduces_the_savitzky_golay_second_derivative():
@@ -238,7 +270,7 @@ def test_puma560_base_parameters_within_5_percent(tmp_path):
     for k in range(2):
         ref = random_smooth(time_grid(SECONDS, DT), 1, 6, amplitude=0.6, bandwidth=1.0, n_components=6, seed=k)
         log = record_log(true_plant, ComputedTorque(prior, kp=100.0, dt=DT), ref, dt=DT / 2, control_dt=DT, seed=k)
-        write_log(tmp_path / f"run{k}.npz", log["t"], log["q"], log["u"], joints=prior.joint_names)
+        write_log(tmp_path / f"run{k}.npz", log["t"], log["q"], log["u"], joints=prior.joint_names, mode="torque")
     fit, val = ident.torque_samples(load_logs(tmp_path, joints=prior.joint_names), plant, WINDOW, ORDER, held_out=0.2)
     res = ident.identify(prior, plant, fit, val, SETTINGS, WINDOW, ORDER)
     nb, n = prior.n_bodies, prior.dof

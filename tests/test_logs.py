@@ -97,6 +97,18 @@ def test_savgol_differentiates_a_cubic_exactly():
     torch.testing.assert_close(m.qdd, 4.0 - 4.2 * tt, rtol=0, atol=1e-8)
 
 
+def test_correlate_of_a_long_signal_equals_numpys():
+    """Long signals go through the FFT: the same valid-part correlation as numpy's, to rounding."""
+    from fnn_torch.learn.logs import correlate
+
+    x = torch.randn(60000, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)  # past the FFT size
+    w = savgol_coefficients(101, 5, 2)
+    got = correlate(x, w)
+    for j in range(3):
+        want = np.correlate(x[:, j].numpy(), w.numpy(), mode="valid")
+        assert np.abs(got[:, j].numpy() - want).max() <= 1e-12 * np.abs(want).max()
+
+
 def test_savgol_coefficients_refuse_bad_settings():
     with pytest.raises(ValueError, match="order"):
         savgol_coefficients(5, 5, 0)
@@ -183,7 +195,8 @@ def test_bad_npz_names_file_and_row(tmp_path):
     with pytest.raises(LogError, match=r"a\.npz, row 7: q is \[nan\]"):
         load_logs(tmp_path / "a.npz")
     np.savez(tmp_path / "a.npz", t=t.numpy(), q=np.zeros((10, 2)), u=np.zeros((10, 2)))
-    with pytest.raises(LogError, match=r"a\.npz: q must have shape \(10, 3\)"):
+    with pytest.raises(LogError, match=r"a\.npz: q has 2 columns, the robot 3 joint\(s\) \(too few joints\); "
+                                       r"q must have shape \(10, 3\)"):
         load_logs(tmp_path / "a.npz", dof=3)
     (tmp_path / "b.npz").write_text("not a zip")
     with pytest.raises(LogError, match=r"b\.npz: not a readable NPZ"):
@@ -221,7 +234,7 @@ def _servo_log(exp, path, seconds=12.0, seed=3):
                          seed=seed)
     pid = PID(kp=2.0, kd=0.05, dof=exp.dof, dt=exp.control_dt, feedforward="position")
     log = record_log(plant, pid, ref, dt=0.001, control_dt=exp.control_dt, seed=seed)
-    return write_log(path, log["t"], log["q"], log["u"], joints=exp.nominal.joint_names)
+    return write_log(path, log["t"], log["q"], log["u"], joints=exp.nominal.joint_names, mode=log["mode"])
 
 
 def test_ffnn_from_logs_matches_the_ffnn_from_the_model(tmp_path):
@@ -258,7 +271,7 @@ def test_saturated_samples_are_left_out(tmp_path):
     q = 0.1 * torch.sin(3 * t)[:, None]
     u = q.clone()
     u[100:150] += 5.0  # a 5 rad position error: 12 V and more, the amplifier saturates
-    write_log(tmp_path / "a.npz", t, q, u)
+    write_log(tmp_path / "a.npz", t, q, u, mode="servo")
     fit, held_out = log_samples(exp)
     assert fit.t.shape[0] + held_out.t.shape[0] == 400 - (config["logs"]["window"] - 1) - 50  # edges, saturated
     assert not bool(((fit.t >= t[100]) & (fit.t <= t[149])).any())

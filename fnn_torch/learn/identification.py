@@ -69,6 +69,7 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -76,7 +77,7 @@ import yaml
 
 from ..model import dynamics
 from ..model.friction import FrictionParams, friction_torque
-from ..model.robot import Actuators, LearnableRobot, RobotModel
+from ..model.robot import Actuators, LearnableRobot, RobotModel, _read_xml
 from ..schema import at_least, boolean, check_section, positive
 from ..sim.plant import Plant
 from .logs import LogRun, correlate, held_out_cut, savgol_coefficients, smooth
@@ -106,6 +107,7 @@ class IdentifySettings:
     adam_iterations: int = at_least(0)  # Adam warm-up steps of the physical refinement (0: L-BFGS alone)
     lr: float = positive()  # Adam learning rate
     lbfgs_iterations: int = at_least(0)  # L-BFGS iterations of the physical refinement (0: least squares, projected)
+    memory_budget_gb: float | None = positive(optional=True, default=None)  # GiB for the fit (null: the machine's)
 
 
 def check_settings(section: dict, key: str = "identify") -> dict:
@@ -260,32 +262,54 @@ def _friction_basis(qd: torch.Tensor, friction: tuple[str, ...], eps: float, v_s
     return [basis[c] for c in _friction_columns(friction)]
 
 
-def regressor(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor, friction: tuple[str, ...],
-              eps: float, stribeck_velocity: float) -> torch.Tensor:
-    """Y (N, n, P) with τ = Y π (:func:`parameter_names` order) for states (N, n).
+REGRESSOR_ROWS = 8192  # samples per autograd pass of the regressor: its graph stays small, whatever the log's length
 
-    Inertial columns from the RNEA itself: τ is linear in π, so ``Y e_k = (τ(π̄ + δ e_k) - τ(π̄)) / δ`` exactly
-    (to rounding) for any point π̄; π̄ = (m = 1, h = 0, I_o = 1) with δ = 0.1 keeps every perturbed body
-    physical, and all P + 1 parameter sets run as one batched RNEA. Armature: q̈_j on joint j; friction:
-    the law's basis.
+
+def regressor(robot: RobotModel, q: torch.Tensor, qd: torch.Tensor | None, qdd: torch.Tensor,
+              friction: tuple[str, ...], eps: float, stribeck_velocity: float) -> torch.Tensor:
+    """Y (N, n, P) with τ = Y π (:func:`parameter_names` order) for states (N, n); ``qd=None``: the
+    regressor of M(q) q̈ alone (at rest, no gravity: the friction columns are 0).
+
+    Inertial columns from the RNEA itself: τ is linear in π, so its gradient with respect to π is Y,
+    exactly, at any point π̄. Each sample gets its own copy of π̄ = (m = 1, h = 0, I_o = 1), so one
+    reverse pass per joint j gives row j of Y for every sample at once (n backward passes of a
+    batched RNEA, in blocks of :data:`REGRESSOR_ROWS` samples, instead of P + 1 RNEAs). Armature:
+    q̈_j on joint j; friction: the law's basis.
     """
     N, n = q.shape
     nb = robot.n_bodies
     like = dict(dtype=q.dtype, device=q.device)
     P = 10 * nb
-    delta = 0.1
     point = torch.zeros(P, **like)
-    point.view(nb, 10)[:, [0, 4, 7, 9]] = 1.0  # m = 1, I_o = 1
-    pis = torch.cat([point[None], point + delta * torch.eye(P, **like)])[:, None]  # (P + 1, 1, P): against (N,)
-    m, c, Ic = _bodies_from_vector(pis, nb)
-    model = robot.replace(mass=m, com=c, inertia=Ic, armature=torch.zeros(P + 1, 1, nb, **like))
-    tau = dynamics.inverse_dynamics(model, q.expand(P + 1, N, n), qd.expand(P + 1, N, n), qdd.expand(P + 1, N, n),
-                                    check=False)  # (P + 1, N, n)
-    inertial = ((tau[1:] - tau[0]) / delta).permute(1, 2, 0)  # (N, n, P)
-    eye = torch.eye(n, **like)
-    cols = [qdd[:, :, None] * eye]  # armature: (N, n, n)
-    cols += [b[:, :, None] * eye for b in _friction_basis(qd, friction, eps, stribeck_velocity)]
-    return torch.cat([inertial, *cols], -1)  # (N, n, P)
+    point.view(nb, 10)[:, [0, 4, 7, 9]] = 1.0  # m = 1, I_o = 1: a physical body
+    basis = [qdd] + _friction_basis(torch.zeros_like(q) if qd is None else qd, friction, eps, stribeck_velocity)
+    Y = torch.zeros(N, n, P + n * len(basis), **like)  # (N, n, P_all), filled in place: no copy of a 1M-row Y
+    for k, x in enumerate(basis):  # armature (q̈_j), then each friction column: on joint j only
+        Y[:, range(n), P + k * n + torch.arange(n)] = x
+    inertial = Y[..., :P]
+    for a in range(0, N, REGRESSOR_ROWS):
+        b = min(a + REGRESSOR_ROWS, N)
+        with torch.enable_grad():
+            pi = point.expand(b - a, P).clone().requires_grad_(True)  # (B, P): one π̄ per sample
+            m, c, Ic = _bodies_from_vector(pi, nb)
+            model = robot.replace(mass=m, com=c, inertia=Ic, armature=torch.zeros(b - a, nb, **like))
+            if qd is None:
+                tau = dynamics.mass_matrix_times(model, q[a:b], qdd[a:b], check=False)  # (B, n)
+            else:
+                tau = dynamics.inverse_dynamics(model, q[a:b], qd[a:b], qdd[a:b], check=False)  # (B, n)
+            for j in range(n):  # ∂τ_j/∂π of each sample: row j of Y
+                inertial[a:b, j] = torch.autograd.grad(tau[:, j].sum(), pi, retain_graph=j < n - 1)[0]
+    return Y
+
+
+REGRESSOR_COPIES = 8  # (N, n, P) float arrays the fit holds at its peak: Y, the weighted copies, the SVD's U, LAPACK's
+
+
+def design_bytes(robot: RobotModel, friction: tuple[str, ...], rows: int, itemsize: int = 8) -> tuple[int, str]:
+    """(bytes, how) the fit of ``rows`` samples holds at its peak: :data:`REGRESSOR_COPIES` regressors (rows, n, P)."""
+    n, P = robot.dof, len(parameter_names(robot, friction))
+    need = REGRESSOR_COPIES * rows * n * P * itemsize
+    return need, f"{rows} samples x {n} joints x {P} parameters x {itemsize} bytes, {REGRESSOR_COPIES} copies"
 
 
 @dataclass(frozen=True)
@@ -309,7 +333,6 @@ def design(robot: RobotModel, parts: list[TorqueSamples], K: torch.Tensor, frict
     ``τ = K * τ̄``; a sample is used where no actuator saturated within the filter's reach. None without samples.
     ``with_regressor=False`` leaves Y empty (held-out data: only τ and the mask are needed)."""
     h = K.shape[0] // 2
-    level = robot.replace(gravity=torch.zeros_like(robot.gravity))
     out = []
     for s in parts:
         if s.q.shape[0] < K.shape[0]:
@@ -318,7 +341,7 @@ def design(robot: RobotModel, parts: list[TorqueSamples], K: torch.Tensor, frict
         q, qdd = _centre(s.q, K), _centre(s.qdd, K)
         if with_regressor:
             Y = correlate(regressor(robot, s.q, s.qd, zero, friction, eps, stribeck_velocity), K)
-            Y = Y + regressor(level, q, torch.zeros_like(q), qdd, friction, eps, stribeck_velocity)  # M(q) q̈ part
+            Y += regressor(robot, q, None, qdd, friction, eps, stribeck_velocity)  # the M(q) q̈ part
         else:
             Y = q.new_zeros(q.shape[0], q.shape[1], 0)
         mask = ~_centre(_dilate(s.bad, h), K)
@@ -337,9 +360,16 @@ def model_torque(robot: RobotModel, friction: tuple[str, ...], coefficients: dic
     for s in parts:
         if s.q.shape[0] < K.shape[0]:
             continue
-        h = dynamics.bias_torques(robot, s.q, s.qd) + friction_torque(friction, s.qd, params)
-        out.append(correlate(h, K) + dynamics.mass_matrix_times(robot, _centre(s.q, K), _centre(s.qdd, K)))
+        h = _by_rows(lambda q, qd: dynamics.bias_torques(robot, q, qd), s.q, s.qd) + friction_torque(friction, s.qd,
+                                                                                                     params)
+        M = _by_rows(lambda q, qdd: dynamics.mass_matrix_times(robot, q, qdd), _centre(s.q, K), _centre(s.qdd, K))
+        out.append(correlate(h, K) + M)
     return torch.cat(out)
+
+
+def _by_rows(fn, *xs: torch.Tensor, rows: int = 32768) -> torch.Tensor:
+    """``fn(*xs)`` of per-sample functions, in blocks of ``rows`` samples (large batches run out of cache)."""
+    return torch.cat([fn(*(x[a:a + rows] for x in xs)) for a in range(0, xs[0].shape[0], rows)])
 
 
 def _scales(robot: RobotModel, prior: torch.Tensor, friction: tuple[str, ...], fit: Design) -> torch.Tensor:
@@ -413,26 +443,31 @@ def _lstsq(Y, tau, mask, sigma, prior, scale, prior_std) -> torch.Tensor:
     return x * scale
 
 
-def _relative_std(A: torch.Tensor, r: torch.Tensor, n: int,
+def _relative_std(A: torch.Tensor, R: torch.Tensor, r: torch.Tensor, n: int,
                   lags: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(relative standard deviation of each scaled parameter from the data alone, singular values of A,
-    the data-only covariance of the scaled parameters).
+    the data-only covariance of the scaled parameters); ``R`` is A's QR factor (A = Q R).
 
-    A = U Σ Vᵀ; directions with Σ_i ≤ 1e-10 Σ_0 carry no information, and a parameter with any weight
-    on them (Σ_{i∉D} V_ki² > 1e-8) is unidentifiable (inf). In the informative directions the estimate
-    is V_D Σ_D⁻¹ U_Dᵀ r, and its covariance is taken with the residuals' correlation in time
-    (the differentiator and the filter correlate neighbours; Newey & West 1987, Bartlett weights over
-    ``lags`` samples): ``cov = Σ_l w_l Σ_k h_k h_{k+l}ᵀ``, h_k the contribution of sample k (its n rows).
+    A = U Σ Vᵀ, Σ and V from R = U_R Σ Vᵀ (a P × P SVD instead of one of the N n rows); directions
+    with Σ_i ≤ 1e-10 Σ_0 carry no information, and a parameter with any weight on them
+    (Σ_{i∉D} V_ki² > 1e-8) is unidentifiable (inf). In the informative directions the estimate is
+    V_D Σ_D⁻¹ U_Dᵀ r = Σ_k h_k with h_k = V_D Σ_D⁻² V_Dᵀ A_kᵀ r_k the contribution of sample k (its n rows;
+    U = A V Σ⁻¹), and its covariance is taken with the residuals' correlation in time (the differentiator
+    and the filter correlate neighbours; Newey & West 1987, Bartlett weights over ``lags`` samples):
+    ``cov = Σ_l w_l Σ_k h_k h_{k+l}ᵀ``.
     """
-    U, S, Vh = torch.linalg.svd(A, full_matrices=False)
+    _, S, Vh = torch.linalg.svd(R)
     D = S > 1e-10 * S[0]
-    Ur = (U[:, D] * r[:, None]).reshape(-1, n, int(D.sum())).sum(1)  # (N, d): Σ_j U_kj r_kj per sample
-    h = ((Ur / S[D]) @ Vh[D]).T  # (P, N)
-    cov = h @ h.T
-    N = h.shape[1]
-    for lag in range(1, min(lags, N - 1) + 1):
-        c = h[:, :-lag] @ h[:, lag:].T
-        cov = cov + (1 - lag / (lags + 1)) * (c + c.T)
+    P = A.shape[1]
+    Ar = torch.einsum("kjp,kj->kp", A.reshape(-1, n, P), r.reshape(-1, n))  # (N, P): A_kᵀ r_k per sample
+    h = Ar @ ((Vh[D].T / S[D] ** 2) @ Vh[D])  # (N, P)
+    # Σ_{|l| ≤ L} (1 - |l|/(L+1)) Σ_k h_k h_{k+l}ᵀ = Σ_m g_m g_mᵀ / (L+1), g_m = Σ_{k=m}^{m+L} h_k the moving sums of
+    # L + 1 samples (h zero outside [0, N), m from -L): exact, and O(N P²) instead of O(N P² L)
+    N, L = h.shape[0], lags
+    c = torch.cat([h.new_zeros(1, h.shape[1]), torch.cumsum(h, 0)])  # (N + 1, P): c_k = Σ_{i<k} h_i
+    m = torch.arange(-L, N, device=h.device)
+    g = c[(m + L + 1).clamp(max=N)] - c[m.clamp(min=0)]  # (N + L, P)
+    cov = g.T @ g / (L + 1)
     rel = cov.diagonal().clamp(min=0).sqrt()
     null = (Vh[~D] ** 2).sum(0) > 1e-8
     return torch.where(null, torch.inf, rel), S, cov
@@ -448,6 +483,8 @@ def _base_order(names: list[str]) -> list[int]:
 
 def base_combinations(A: torch.Tensor, names: list[str], tol: float = 1e-7) -> tuple[list[int], torch.Tensor]:
     """(kept columns, K (kept, P)): every column of A (scaled) as a combination of the kept ones, ``A = A_kept K``.
+
+    A may be given by its QR factor R (A = Q R): the same inner products, so the same columns and K.
 
     A pivoted Gram-Schmidt pass in :func:`_base_order`: a column whose residual after projection on
     the kept ones is below ``tol`` of its norm (or whose norm is below ``tol`` of the largest) is
@@ -525,6 +562,18 @@ class _Friction(torch.nn.Module):
         return [out[c] for c in self.columns]
 
 
+def _normal_equations(Y: torch.Tensor, tau: torch.Tensor, w: torch.Tensor,
+                      rows: int = 65536) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(G, g, c) with Σ_kj (w_kj (Y_kj π - τ_kj))² = πᵀ G π - 2 gᵀ π + c, summed in blocks of ``rows`` samples."""
+    P = Y.shape[-1]
+    G, g, c = Y.new_zeros(P, P), Y.new_zeros(P), Y.new_zeros(())
+    for a in range(0, Y.shape[0], rows):
+        A = (Y[a:a + rows] * w[a:a + rows, :, None]).reshape(-1, P)  # (B n, P)
+        b = (tau[a:a + rows] * w[a:a + rows]).reshape(-1)
+        G, g, c = G + A.T @ A, g + A.T @ b, c + b @ b
+    return G, g, c
+
+
 def _refine(start: RobotModel, start_friction, columns, Y, tau, mask, sigma, prior, scale, settings: dict,
             learn_armature: bool) -> tuple[RobotModel, torch.Tensor, torch.Tensor]:
     """Step 2: the objective of step 1 over physical parameters (LearnableRobot), Adam then L-BFGS."""
@@ -537,7 +586,7 @@ def _refine(start: RobotModel, start_friction, columns, Y, tau, mask, sigma, pri
         p.data = p.data.contiguous()
     fric = _Friction(columns, start_friction, n)
     params = [p for p in [*body.parameters(), *fric.parameters()] if p is not None]
-    w = mask / sigma
+    G, g, c = _normal_equations(Y, tau, mask / sigma)
     count = float(mask.sum())
 
     def pi_of():
@@ -545,10 +594,10 @@ def _refine(start: RobotModel, start_friction, columns, Y, tau, mask, sigma, pri
         arm = model.armature if model.mimic is None else model.armature[:n]
         return torch.cat([_inertial_vector(model.mass, model.com, model.inertia), arm, *fric.values()])
 
-    def objective():
+    def objective():  # Σ (w (Y π - τ))² through the normal equations: O(P²) per evaluation, not O(N n P)
         pi = pi_of()
-        r = (Y @ pi - tau) * w
-        return ((r * r).sum() + (((pi - prior) / (scale * settings["prior_std"])) ** 2).sum()) / count
+        fit = pi @ (G @ pi) - 2 * (g @ pi) + c
+        return (fit + (((pi - prior) / (scale * settings["prior_std"])) ** 2).sum()) / count
 
     if settings["adam_iterations"]:
         adam = torch.optim.Adam(params, lr=settings["lr"])
@@ -588,14 +637,17 @@ def fit_rmse(robot: RobotModel, plant: Plant, parts: list[TorqueSamples], K: tor
 
 
 def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out: list[TorqueSamples],
-             settings: dict, window: int, order: int, truth: RobotModel | None = None) -> Identification:
+             settings: dict, window: int, order: int, truth: RobotModel | None = None,
+             progress: Callable[[str], None] | None = None) -> Identification:
     """Identify the arm of ``prior`` (the URDF model) from :func:`torque_samples`' parts.
 
     ``plant`` gives the friction law (its ε and v_s); ``settings`` is a checked ``identify`` section
     (:class:`IdentifySettings`); ``window`` and ``order`` are the differentiator's (the filter of
     :func:`design`, and the discount of the identifiability estimate, module docstring). ``truth``,
     when the logs are simulated from a known arm (its actuators' friction included), adds its RMSE.
+    ``progress`` is told, in a line, each stage that is done (identify.py prints them with the time).
     """
+    say = progress or (lambda line: None)
     if prior.mimic is not None:
         raise ValueError(f"robot {prior.name!r} has mimic joints; identification supports robots without them")
     K = acceleration_kernel(window, order).to(prior.dtype)
@@ -607,17 +659,17 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
         raise ValueError(f"{count} usable samples to fit (runs longer than {window + len(K)} samples, actuators "
                          "not saturated); log more motion")
     val = design(prior, held_out, K, friction, eps, v_s, with_regressor=False) if held_out else None
-    friction = plant.friction
     columns = _friction_columns(friction)
     nb, n = prior.n_bodies, prior.dof
     names = parameter_names(prior, friction)
     pi0 = standard_parameters(prior, friction)
     Y, tau, mask = data.Y, data.tau, data.mask.to(data.tau.dtype)
     scale = _scales(prior, pi0, friction, data)
+    say(f"regressor of {data.count} samples x {n} joints x {len(names)} parameters built")
     free = torch.ones(len(names), dtype=torch.bool)
     if not settings["armature"]:  # the armature stays the URDF/YAML's: its columns move to the known side
         free[10 * nb:10 * nb + n] = False
-    Yf, tau_f = Y[..., free], tau - Y[..., ~free] @ pi0[~free]
+    Yf, tau_f = (Y, tau) if bool(free.all()) else (Y[..., free], tau - Y[..., ~free] @ pi0[~free])
 
     # -- step 1: weighted least squares with the prior; σ_j from a first, unweighted pass
     sigma = torch.ones(n, dtype=tau.dtype)
@@ -630,7 +682,9 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
     rel = torch.full((len(names),), torch.inf, dtype=tau.dtype)
     A = (Yf * (mask / sigma)[..., None]).reshape(-1, int(free.sum())) * scale[free]  # (N n, P_free)
     r = ((Y @ pi_ls - tau) * mask / sigma).reshape(-1)  # weighted residual (N n,)
-    rel[free], S, cov = _relative_std(A, r, n, lags=window + K.shape[0])
+    say("least squares with the URDF prior solved")
+    R = torch.linalg.qr(A, mode="r").R  # (P_free, P_free): A's inner products in P² numbers, A = Q R
+    rel[free], S, cov = _relative_std(A, R, r, n, lags=window + K.shape[0])
     # relative to the parameter's own URDF value (to its scale where that is 0): a claim of "within x %"
     # is about the value, however small it is against the torques (a tiny friction is not identified)
     reference = torch.where(pi0 != 0, pi0.abs(), scale)
@@ -639,10 +693,13 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
 
     # -- base parameters: the combinations the data determine (module docstring)
     free_idx = torch.nonzero(free).flatten()
-    kept, Kb = base_combinations(A, [names[k] for k in free_idx.tolist()])
+    kept, Kb = base_combinations(R, [names[k] for k in free_idx.tolist()])  # R: the same combinations as A
     T = torch.zeros(len(kept), len(names), dtype=tau.dtype)  # β = T π (unscaled)
     T[:, free_idx] = Kb * scale[free_idx][kept, None] / scale[free_idx]
     beta_std = (Kb @ cov @ Kb.T).diagonal().clamp(min=0).sqrt() * scale[free_idx][kept]
+
+    del A, r
+    say(f"identifiability: {int(identifiable.sum())} of {len(names)} parameters, {len(kept)} base parameters")
 
     # -- step 2: physical refinement
     start, start_friction = _physical_start(prior, pi_ls, scale)
@@ -665,6 +722,7 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
     base = BaseParameters([base_name(k, Kb[b], [names[i] for i in free_idx.tolist()], scale[free_idx])
                            for b, k in enumerate(kept)], T, beta_std / beta_ref,
                           beta_std / beta_ref <= settings["tolerance"])
+    say("physical refinement done")
     out = Identification(model, friction, names, pi0, pi_ls, pi_id, scale, rel, identifiable, S,
                          samples={"train": data.count, "held_out": 0 if val is None else val.count},
                          physical_ls=physical, kernel=K, base=base)
@@ -674,6 +732,7 @@ def identify(prior: RobotModel, plant: Plant, fit: list[TorqueSamples], held_out
                                "prior": fit_rmse(prior, plant, parts, K, d.mask)}
             if truth is not None:
                 out.rmse[split]["true"] = fit_rmse(truth, plant, parts, K, d.mask)
+    say("fit RMSE computed")
     return out
 
 
@@ -701,10 +760,13 @@ def _prior_names(prior_urdf: Path | None, robot: RobotModel) -> tuple[str, list[
     generic = ("base_link", [f"{j}_link" for j in robot.joint_names], "tool")
     if prior_urdf is None:
         return generic
-    root = ET.fromstring(Path(prior_urdf).read_bytes())
-    child = {j.get("name"): j.find("child").get("link") for j in root.iter("joint")}
-    parents = {j.find("child").get("link") for j in root.iter("joint")}
-    links = [lk.get("name") for lk in root.iter("link")]
+    # the robot's own <joint> and <link> elements only: a <transmission> names joints too, without a <child>
+    # (the UR5 of example-robot-data); read as the loader reads it (no entities, kinematic elements only)
+    root = _read_xml(Path(prior_urdf).read_bytes(), str(prior_urdf))
+    joints = [j for j in root.findall("joint") if j.find("child") is not None]
+    child = {j.get("name"): j.find("child").get("link") for j in joints}
+    parents = set(child.values())
+    links = [lk.get("name") for lk in root.findall("link")]
     base = next((lk for lk in links if lk not in parents), generic[0])
     tool = "tool"
     yaml_path = Path(prior_urdf).with_suffix(".yaml")

@@ -87,7 +87,10 @@ def log_samples(exp: Experiment):
     since there the input no longer realises the motion. Called before the run dir is touched.
     """
     config, settings = exp.config, exp.config["logs"]
-    runs = load_logs(config["data"], joints=exp.nominal.joint_names, dof=exp.dof)
+    runs = load_logs(config["data"], joints=exp.nominal.joint_names, dof=exp.dof, control_dt=exp.control_dt,
+                     plant_mode=exp.plant.mode, mode=settings["mode"], resample=settings["resample"],
+                     limits=(exp.nominal.lower, exp.nominal.upper), locked=tuple(exp.locked),
+                     say=print)  # checked for what they claim
     fit, held_out = samples(runs, settings["window"], settings["order"], settings["velocity"], settings["held_out"],
                             settings["input_delay"])
     parts = []

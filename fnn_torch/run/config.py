@@ -9,6 +9,7 @@ turns it into library objects. Every error is a one-line :class:`ConfigError` na
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -17,16 +18,20 @@ import torch
 from omegaconf import OmegaConf
 
 from ..control.registry import (
+    CONTROLLERS,
+    TUNED_BASELINES,
     CTCSection,
     FGSPIDSection,
     MRGSSection,
     PIDSection,
     controller_spec,
 )
+from ..eval.evaluation import convergence_step
 from ..eval.task import HOMES
 from ..learn.logs import LogSettings
 from ..learn.training import LOSSES, LR_SCHEDULES
 from ..model.friction import FRICTION_MODELS
+from ..model.robot import load_robot
 from ..schema import (
     ConfigError,
     at_least,
@@ -43,10 +48,19 @@ from ..schema import (
 from ..sim.disturbance import DISTURBANCES
 from ..sim.integrators import INTEGRATORS
 from ..sim.reference import REFERENCES
-from ..sim.rollout import COMPILE_MODES
+from ..sim.rollout import (
+    BACKWARD_FACTOR,
+    COMPILE_MODES,
+    STEP_LIMIT,
+    STEP_WORDS,
+    format_bytes,
+    memory_limit,
+    rollout_bytes,
+)
 
 __all__ = ["ConfigError", "validate", "validate_scenario", "dtype_of", "RESUMABLE_KEYS", "DTYPES",
-           "validate_evaluate", "check_top_level", "upgrade_config", "MOVED_KEYS"]
+           "validate_evaluate", "check_top_level", "upgrade_config", "MOVED_KEYS", "check_training_size",
+           "check_scenario_size", "nominal_dof"]
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # task.protocol: held_out trains on references drawn from the scenario families (never the evaluation's own);
@@ -286,6 +300,7 @@ def validate(cfg: dict, sections=None) -> dict:
     With ``sections`` only those are checked (the evaluator reads a run's robot, plant,
     controller, baselines, trainer and timing). A config of 0.1 is read through :func:`upgrade_config`.
     """
+    moved = [k for k in MOVED_KEYS if isinstance(cfg.get("trainer"), dict) and k.split(".", 1)[1] in cfg["trainer"]]
     cfg = dict(upgrade_config(cfg))
     if sections is None:
         check_top_level(cfg, TOP_LEVEL, ["controller", *SECTIONS])
@@ -305,7 +320,196 @@ def validate(cfg: dict, sections=None) -> dict:
                           f"= [2, {cfg['logs']['window']})")
     if "timing" in names:
         _check_timing(cfg["timing"])
+    if sections is None:  # a training run: sized before anything is built
+        try:
+            check_training_size(cfg, nominal_dof(cfg["robot"]))
+        except ConfigError as exc:
+            named = [k for k in moved if MOVED_KEYS[k] in str(exc)]  # a 0.1 config names the keys as it spells them
+            raise ConfigError(str(exc) + "".join(f" ({MOVED_KEYS[k]} is 0.1's {k})" for k in named)) from None
     return cfg
+
+
+# -- sized before it starts ----------------------------------------------------------------------------
+def nominal_dof(section: dict) -> int | None:
+    """The joints the controllers drive (the arm less ``robot.locked`` / ``robot.active``), from the URDF alone;
+    None where it does not load (build_experiment then says why, in its own words)."""
+    try:
+        with warnings.catch_warnings():  # build_experiment warns once, when it loads the arm for the run
+            warnings.simplefilter("ignore")
+            names = load_robot(section["name"]).joint_names
+    except (ValueError, OSError):
+        return None
+    if section["active"] is not None:
+        return sum(j in section["active"] for j in names) or None
+    return len(names) - sum(j in names for j in (section["locked"] or {}))
+
+
+def _control_steps(horizon: float, control_dt: float) -> int:
+    return round(horizon / control_dt) + 1  # the control instants of 0 : control_dt : horizon (time_grid)
+
+
+def _substeps(section: dict) -> int:
+    return round(section["control_dt"] / section["dt"])
+
+
+class _Sizes:
+    """What one run will hold and run, part by part, compared with the limits; one ConfigError naming the keys."""
+
+    def __init__(self, what: str, limit: tuple[float, str] | None):
+        self.what, self.limit = what, limit
+        self.memory: list[tuple[float, str]] = []  # (need / limit, message) of each part over its limit
+        self.steps: list[tuple[int, str, str]] = []  # (integration steps, how, keys) of each part
+
+    def hold(self, part: str, need: tuple[int, str], keys: str, limit: tuple[float, str] | None = None) -> None:
+        """``part`` holds ``need`` = (bytes, how) at once, against ``limit`` (default: the machine's); ``keys``."""
+        limit = limit or self.limit
+        if limit is not None and need[0] > limit[0]:
+            self.memory.append((need[0] / limit[0], f"{part} needs {format_bytes(need[0])} ({need[1]}); the limit is "
+                                                    f"{format_bytes(limit[0])} ({limit[1]}): {keys}"))
+
+    def run(self, steps: int, how: str, keys: str) -> None:
+        """Integration steps one after another (``how``); ``keys`` lower them."""
+        self.steps.append((steps, how, keys))
+
+    def check(self) -> None:
+        problems = [max(self.memory)[1]] if self.memory else []
+        total = sum(s for s, _, _ in self.steps)
+        if total > STEP_LIMIT:
+            steps, how, keys = max(self.steps)
+            problems.append(f"{self.what} runs {total:.3g} integration steps one after another, {steps:.3g} of them "
+                            f"in {how} (the limit is {STEP_LIMIT:.0e}, days of machine time): {keys}")
+        if problems:
+            raise ConfigError("; and ".join(problems))
+
+
+def check_training_size(cfg: dict, dof: int | None, available: int | None = None) -> None:
+    """Refuse in one line a training config that would not fit the memory or would run for days, before any work.
+
+    From the config's numbers alone (:func:`~fnn_torch.sim.rollout.rollout_bytes`; ``dof``: the arm's driven
+    joints, None: unknown, then only the steps are checked). Held at once: a stage-2 epoch (its references,
+    records and backward; the backward also against ``trainer.memory_budget_gb`` where that bounds it), a
+    validation rollout, stage 1's samples, the scenario reference and curves, the final evaluation table, each
+    against :data:`~fnn_torch.sim.rollout.MEMORY_FRACTION` of ``available`` bytes (default: the device's,
+    :func:`~fnn_torch.sim.rollout.available_memory`). Run: the integration steps of every rollout of the run,
+    against :data:`~fnn_torch.sim.rollout.STEP_LIMIT`.
+    """
+    task, trainer, train, ev = cfg["task"], cfg["trainer"], cfg["timing"]["train"], cfg["timing"]["eval"]
+    control_dt, sub, ev_sub = train["control_dt"], _substeps(train), _substeps(ev)
+    main = cfg["controller"]["name"]
+    stages = [controller_spec(main).trains] + [CONTROLLERS[b].trains for b in TUNED_BASELINES if b != main]
+    epochs = [trainer[s]["epochs"] for s in stages if s is not None]
+    validations = sum(math.ceil(e / trainer["val_every"]) + 1 for e in epochs if e > 0)  # and the curves as often
+    paper = task["protocol"] == "paper"
+    if paper:  # stage 2 on the scenario's target trajectory, one reference
+        horizon, batch, keys = cfg["scenario"]["horizon"], 1, "lower scenario.horizon (task.protocol: paper)"
+        where = f"scenario.horizon = {horizon:g} s"
+    else:
+        horizon, batch, keys = task["horizon"], task["batch"], "lower task.horizon or task.batch"
+        where = f"task.horizon = {horizon:g} s at task.batch = {batch}"
+    T, T_val = _control_steps(horizon, control_dt), _control_steps(min(cfg["scenario"]["horizon"],
+                                                                       trainer["val_horizon"]), control_dt)
+    T_scenario, T_eval = (_control_steps(cfg[k0][k1], control_dt) for k0, k1 in (("scenario", "horizon"),
+                                                                                 ("trainer", "eval_horizon")))
+    sizes = _Sizes("training", memory_limit(cfg["device"], available))
+    if dof is not None:
+        plant = cfg["plant"]
+        held = dict(word=DTYPES[cfg["dtype"]].itemsize, disturbance=plant["disturbance"] is not None)
+        inputs = 3 + (plant["sensor_noise"] > 0) + (plant["velocity_noise"] > 0)  # q, q̇, q̈ and the noise
+        if sum(epochs):
+            _stage_2_epoch(sizes, trainer, T, batch, dof, sub, inputs, held, where, keys)
+            if not paper:
+                sizes.hold(f"a validation rollout of task.horizon = {horizon:g} s at task.val_batch = "
+                           f"{task['val_batch']}", rollout_bytes(T, task["val_batch"], dof, substeps=sub,
+                                                                  inputs=inputs, **held),
+                           "lower task.horizon or task.val_batch")
+        sizes.hold(f"stage 1 on task.ffnn_samples = {task['ffnn_samples']:.3g} samples",
+                   rollout_bytes(task["ffnn_samples"], 1, dof, word=held["word"], inputs=4, trajectories=0),
+                   "lower task.ffnn_samples")  # the reference and its targets
+        sizes.hold(f"the scenario reference of scenario.horizon = {cfg['scenario']['horizon']:g} s",
+                   rollout_bytes(T_scenario, 1, dof, inputs=3, trajectories=0, word=held["word"]),
+                   "lower scenario.horizon")
+        sizes.hold(f"a scenario curve of trainer.val_horizon = {trainer['val_horizon']:g} s",
+                   rollout_bytes(T_val, 1, dof, substeps=sub, inputs=inputs, **held), "lower trainer.val_horizon")
+        sizes.hold(f"the evaluation table of trainer.eval_horizon = {trainer['eval_horizon']:g} s",
+                   rollout_bytes(T_eval, 1, dof, substeps=ev_sub, inputs=inputs, trajectories=len(CONTROLLERS) + 1,
+                                 **held), "lower trainer.eval_horizon")
+    rollouts = sum(epochs) + (0 if paper else validations)
+    sizes.run(rollouts * T * sub, f"{rollouts} training and validation rollouts of {T:.3g} control steps x {sub:.3g} "
+              f"substeps of timing.train.dt = {train['dt']:g} s",
+              f"lower {'scenario.horizon' if paper else 'task.horizon'} or the epochs (trainer.fngs.epochs, "
+              "trainer.pid.epochs), or raise timing.train.dt")
+    sizes.run(validations * T_val * sub, f"{validations} scenario curves of {T_val:.3g} control steps x {sub:.3g} "
+              f"substeps of timing.train.dt = {train['dt']:g} s",
+              "lower trainer.val_horizon or raise timing.train.dt")
+    check = convergence_step(ev["dt"], ev["control_dt"]) if ev["check"] else None
+    runs = len(CONTROLLERS) * (1 + (0 if check is None else ev["dt"] / check))  # the check step: half or twice
+    sizes.run(math.ceil(runs * T_eval * ev_sub), f"the evaluation table ({runs:.3g} rollouts of {T_eval:.3g} control "
+              f"steps x {ev_sub:.3g} substeps of timing.eval.dt = {ev['dt']:g} s)",
+              "lower trainer.eval_horizon or raise timing.eval.dt")
+    sizes.check()
+
+
+def _stage_2_epoch(sizes: _Sizes, trainer: dict, T: int, batch: int, dof: int, sub: int, inputs: int, held: dict,
+                   where: str, keys: str) -> None:
+    """A stage-2 epoch's references, records and backward against the machine; the backward alone against
+    ``trainer.memory_budget_gb``, which bounds it (simulate's memory_budget) when no checkpoint_every is given."""
+    bounded = trainer["memory_budget_gb"] is not None or trainer["checkpoint_every"] is not None
+    epoch = dict(substeps=sub, grad=True, bounded=bounded, **held)
+    fix = keys if bounded else keys + ", or set trainer.memory_budget_gb (gradient checkpointing)"
+    if bounded and sub > 1:  # a checkpoint segment holds at least one control period's integration steps
+        fix += ", or raise timing.train.dt"
+    sizes.hold(f"a stage-2 epoch of {where}", rollout_bytes(T, batch, dof, inputs=inputs, **epoch), fix)
+    budget = trainer["memory_budget_gb"]
+    if budget is not None and trainer["checkpoint_every"] is None:
+        backward = rollout_bytes(T, batch, dof, inputs=0, **epoch)
+        if sizes.limit is not None and backward[0] <= sizes.limit[0]:  # the machine would hold it
+            fix += f", or raise trainer.memory_budget_gb above {math.ceil(backward[0] / 2**30 * 10) / 10:g}"
+        sizes.hold(f"the backward of a stage-2 epoch of {where}", backward, fix,
+                   (budget * 2**30, f"trainer.memory_budget_gb = {budget:g}"))
+
+
+def check_scenario_size(scenario, grid: dict | None, exp, timing, cfg: dict, controllers: int,
+                        available: int | None = None) -> None:
+    """Refuse in one line an evaluation of ``scenario`` that would not fit the memory or would run for days.
+
+    ``exp`` is the run's Experiment, ``timing`` the evaluation's, ``cfg`` evaluate.py's checked config (``horizon``,
+    ``dt``, ``optimal``, ``check_convergence``) and ``controllers`` how many are compared. Upper bounds of both
+    ways the controllers run (side by side in one batched rollout, or one after another): held at once, every
+    controller's trajectory on the reference and, for the coupling index, on each joint's held reference (with a
+    copy of its reference each), those of the check step's rerun, and the optimal row's linearisation of every
+    control instant at once; a ``grid`` makes each of them one batch element per grid point. Run one after
+    another: each of those rollouts and the optimal row's (two warm starts and about two per Gauss-Newton
+    iteration). Against :data:`~fnn_torch.sim.rollout.MEMORY_FRACTION` of ``available`` bytes (default: the
+    device's) and :data:`~fnn_torch.sim.rollout.STEP_LIMIT`.
+    """
+    n, word, plant = exp.dof, exp.dtype.itemsize, exp.plant
+    sub, T = timing.substeps, _control_steps(scenario.horizon, timing.control_dt)
+    batch = math.prod(len(grid[k]) for k in ("payload", "friction_scale", "inertia_scale")) if grid else 1
+    keys = f"lower {'horizon=' if cfg['horizon'] else f'scenario.horizon of {scenario.name}'}"
+    keys += " or the grid's points (scenario.grid)" if grid else ""
+    check = cfg["check_convergence"]
+    check = exp.config["timing"]["eval"]["check"] and not grid if check is None else check and not grid
+    optimal = cfg["optimal"] if not grid else None
+    references = 1 + (n if scenario.coupling and n > 1 and not grid else 0)  # the coupling index: joint j alone
+    held = controllers * (references + check)  # trajectories held at once, each with its copy of the reference
+    inputs = 3 + (plant.sensor_noise > 0) + (plant.velocity_noise > 0)  # q, q̇, q̈ and the noise
+    # the optimal row: its linearisation's graph of every control instant at once, A, B and K (8 n numbers per
+    # joint) and three trial trajectories (7 each)
+    row = 0 if optimal is None else STEP_WORDS * BACKWARD_FACTOR * sub + 8 * n + 3 * 7
+    where = f"scenario {scenario.name} ({scenario.horizon:g} s" + (f", {batch} grid points)" if grid else ")")
+    sizes = _Sizes(f"evaluating {where}", memory_limit(exp.device, available))
+    sizes.hold(f"evaluating {where}", rollout_bytes(T, batch, n, substeps=sub, word=word, inputs=inputs * (1 + held),
+                                                    disturbance=plant.disturbance is not None, extra=row,
+                                                    trajectories=held),
+               keys + (", or optimal=null" if optimal is not None else ""))
+    runs = controllers * references
+    if check:  # the rerun at the check step: half or twice the integration steps
+        runs += controllers * timing.dt / convergence_step(timing.dt, timing.control_dt)
+    if optimal is not None:
+        runs += 2 + 2 * optimal.get("max_iterations", 30)
+    sizes.run(math.ceil(runs * T * sub), f"{runs:.3g} rollouts of {T:.3g} control steps x {sub:.3g} substeps of "
+              f"dt = {timing.dt:g} s", f"{keys} or raise dt=" + (", or optimal=null" if optimal else ""))
+    sizes.check()
 
 
 def validate_scenario(section: dict, key: str = "scenario") -> dict:
@@ -336,6 +540,11 @@ EVALUATE_TOP_LEVEL = {
                               optional=True),
     "optimal": rule(_optimal_options, "null or {max_iterations: int >= 1, tolerance: > 0} (the optimal row's options)",
                     optional=True),
+    "cache_dir": rule(lambda v: isinstance(v, str) and v != "", "a directory for the optimal rows (null: none)",
+                      optional=True),
+    "jobs": at_least(1),
+    "dry_run": boolean(),
+    "progress": boolean(),
 }
 
 

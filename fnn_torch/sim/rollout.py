@@ -11,7 +11,10 @@ is input checks plus a loop over segments of it; a segment is run as chunks of `
 ``torch.compile`` (``compile=True``). Everything is differentiable w.r.t. controller
 parameters, plant parameters and initial state; ``truncate_every`` (truncated BPTT),
 ``checkpoint_every`` (gradient checkpointing per segment) and ``memory_budget`` (which picks the
-checkpoint segment) bound the memory of long horizons.
+checkpoint segment) bound the memory of long horizons. Before it allocates anything, :func:`simulate` sizes itself
+(:func:`check_rollout_size`: :func:`rollout_bytes` against :func:`memory_limit`, integration steps against
+:data:`STEP_LIMIT`) and refuses what would not fit or would run for days, in one line; the scripts size their whole
+run with the same arithmetic (``fnn_torch.run.config.check_training_size``, ``check_scenario_size``).
 
 Shapes: trajectories are time-first, (T, B, n), with T the number of control instants.
 Timing: a :class:`~fnn_torch.sim.timing.Timing` (integration step, control period, integrator), validated once;
@@ -36,7 +39,9 @@ from .timing import Timing
 
 __all__ = ["Trajectory", "Timing", "LoopState", "StepInputs", "Record", "control_step", "run_steps", "simulate",
            "SimulationError", "COMPILE_OPTIONS", "BACKWARD_FACTOR", "RECORD_FACTOR", "worth_compiling",
-           "estimate_step_memory", "choose_checkpoint_every", "step_jacobian", "spectral_radii", "resolve_timing"]
+           "estimate_step_memory", "choose_checkpoint_every", "step_jacobian", "spectral_radii", "resolve_timing",
+           "RECORD_FIELDS", "INFO_WORDS", "STEP_WORDS", "MEMORY_FRACTION", "STEP_LIMIT", "available_memory",
+           "memory_limit", "format_bytes", "rollout_bytes", "check_rollout_size"]
 
 
 class SimulationError(FloatingPointError):
@@ -369,6 +374,129 @@ def choose_checkpoint_every(T: int, step_bytes: int, state_bytes: int, record_by
     return best
 
 
+# ---------------------------------------------------------------------------------------------
+# Sizing: what a rollout will hold and how long it runs, by arithmetic on its sizes (nothing allocated)
+# ---------------------------------------------------------------------------------------------
+RECORD_FIELDS = 6  # (T, B, n) tensors of every Record: q, q̇, q̈, u, τ, q_meas
+# The most a controller records per joint besides (Trajectory.info): the FN-GS' K_p, K_i, K_v, u_fb, u_ff and its 9
+# rule strengths (the PIDs 3-4).
+INFO_WORDS = 14
+# Numbers autograd keeps per batch element, joint and integration step: estimate_step_memory of one RK4 control step,
+# every controller of the registry, measured 180-260 (puma560 with one joint driven), 545-620 (two_link) and
+# 710-910 (puma560) per joint.
+STEP_WORDS = 1000
+MEMORY_FRACTION = 0.5  # of the machine's available memory that one run may plan to hold
+STEP_LIMIT = 10**10  # integration steps one after another in a run: beyond it, days of machine time
+
+
+def available_memory(device="cpu") -> int | None:
+    """Bytes free for new tensors on ``device``: the GPU's free memory on CUDA, else the machine's MemAvailable
+    (/proc/meminfo, or the free physical pages of os.sysconf); None where neither can be read."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def memory_limit(device="cpu", available: int | None = None) -> tuple[float, str] | None:
+    """(bytes, what they are) that one run may plan to hold on ``device``: :data:`MEMORY_FRACTION` of ``available``
+    (default: :func:`available_memory`); None where the machine says nothing."""
+    available = available_memory(device) if available is None else available
+    if available is None:
+        return None
+    return MEMORY_FRACTION * available, f"{100 * MEMORY_FRACTION:g} % of the {format_bytes(available)} available"
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes in binary units, three digits: 512 B, 2.0 GiB, 1.1 TiB."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.3g} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
+
+
+def rollout_bytes(T: int, B: int, n: int, *, substeps: int = 1, word: int = 8, grad: bool = False,
+                  bounded: bool = False, info: int = INFO_WORDS, inputs: int = 3, disturbance: bool = False,
+                  trajectories: int = 1, extra: float = 0) -> tuple[int, str]:
+    """(bytes, how) one :func:`simulate` call holds at its peak, from its sizes: T control steps, B, n joints.
+
+    Per control step, batch element and joint: ``inputs`` tensors still to be allocated (the reference's q, q̇,
+    q̈: 3; sensor noise: one per noisy sensor), ``substeps`` of the disturbance T_d when there is one, and the
+    ``trajectories`` records kept (:data:`RECORD_FIELDS` + ``info`` each, :data:`RECORD_FACTOR` of that with
+    ``grad``: the loss's graph over them). With ``grad`` the backward keeps :data:`STEP_WORDS` ·
+    :data:`BACKWARD_FACTOR` per integration step: of every step when it is not ``bounded``, of at least one
+    control step (one checkpoint segment) when it is; ``extra`` adds the caller's own numbers. ``how`` spells the
+    product out for a message.
+    """
+    numbers = extra + inputs + (substeps if disturbance else 0) + trajectories * (RECORD_FIELDS + info) * (
+        RECORD_FACTOR if grad else 1)
+    graph = STEP_WORDS * BACKWARD_FACTOR * substeps if grad else 0  # per control step, element and joint
+    per_step = numbers + (0 if bounded else graph)
+    how = f"{T:.3g} steps x {B} x {n} joint{'s' if n != 1 else ''} x {per_step:.3g} numbers x {word} B"
+    total = T * B * n * per_step * word
+    if bounded and graph:
+        total += B * n * graph * word
+        how += f", + one control step's graph: {substeps} substeps x {B} x {n} x {graph / substeps:.3g} x {word} B"
+    return math.ceil(total), how
+
+
+def check_rollout_size(T: int, B: int, n: int, timing: Timing, *, word: int = 8, grad: bool = False,
+                       bounded: bool = False, inputs: int = 0, disturbance: bool = False, device="cpu") -> None:
+    """Refuse in one line (ValueError) a rollout that would run more than :data:`STEP_LIMIT` integration steps or
+    hold more than :func:`memory_limit` (:func:`rollout_bytes`, its records without the controller's diagnostics),
+    before it allocates anything: :func:`simulate`'s check of its own inputs."""
+    problems = []
+    steps = T * timing.substeps
+    if steps > STEP_LIMIT:
+        problems.append(f"runs {steps:.3g} integration steps ({T} control steps x {timing.substeps} substeps of "
+                        f"dt = {timing.dt:g} s; the limit is {STEP_LIMIT:.0e})")
+    need, how = rollout_bytes(T, B, n, substeps=timing.substeps, word=word, grad=grad, bounded=bounded, info=0,
+                              inputs=inputs, disturbance=disturbance)
+    limit = memory_limit(device)
+    if limit is not None and need > limit[0]:
+        problems.append(f"needs {format_bytes(need)} ({how}; the limit is {format_bytes(limit[0])}, {limit[1]})")
+    if problems:
+        fix = "shorten the reference, lower its batch or raise dt"
+        if grad and not bounded:
+            fix += ", or give memory_budget= or checkpoint_every= (gradient checkpointing)"
+        raise ValueError(f"simulate: this rollout {' and '.join(problems)}: {fix}")
+
+
+def _requires_grad(*objects, depth: int = 3) -> bool:
+    """Whether a tensor in ``objects`` (modules' parameters, dataclass fields, containers, a few levels deep)
+    requires grad: whether a rollout of them builds an autograd graph."""
+    for x in objects:
+        if isinstance(x, torch.Tensor):
+            if x.requires_grad:
+                return True
+        elif isinstance(x, torch.nn.Module):
+            if any(p.requires_grad for p in x.parameters()):
+                return True
+        elif depth > 0:
+            if isinstance(x, dict):
+                parts = list(x.values())
+            elif isinstance(x, (list, tuple)):
+                parts = list(x)
+            elif hasattr(x, "__dict__") and not isinstance(x, type):
+                parts = list(vars(x).values())
+            else:
+                continue
+            if _requires_grad(*parts, depth=depth - 1):
+                return True
+    return False
+
+
 def _nbytes(x) -> int:
     if isinstance(x, torch.Tensor):
         return x.numel() * x.element_size()
@@ -414,7 +542,9 @@ def simulate(
     (when grad is enabled and no ``checkpoint_every`` is given). ``compile=True`` runs chunks of
     ``chunk`` control steps (default ``COMPILE_OPTIONS["chunk"]``) through ``torch.compile``
     (eager fallback with a warning if compilation fails); ``"auto"`` decides by
-    :func:`worth_compiling` for this rollout's length. ``seed`` draws the sensor noise.
+    :func:`worth_compiling` for this rollout's length. ``seed`` draws the sensor noise. A rollout that would
+    not fit the device's memory or would run more than :data:`STEP_LIMIT` integration steps is refused
+    (:func:`check_rollout_size`, a one-line ValueError) before anything is allocated.
     """
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.sim.reference.Reference, got {type(reference).__name__}")
@@ -451,6 +581,11 @@ def simulate(
     for name, x in (("q0", q), ("qd0", qd)):
         if x.shape != (B, n):
             raise ValueError(f"{name} must have shape ({B}, {n}), got {tuple(x.shape)}")
+    grad = torch.is_grad_enabled() and _requires_grad(controller, plant, reference, q, qd)
+    check_rollout_size(T, B, n, timing, word=reference.q.element_size(), grad=grad,
+                       bounded=checkpoint_every is not None or memory_budget is not None,
+                       inputs=(plant.sensor_noise > 0) + (plant.velocity_noise > 0),
+                       disturbance=plant.disturbance is not None, device=device)
 
     # Everything random or time-varying is drawn up front: reproducible, and checkpoint-safe.
     gen = torch.Generator().manual_seed(int(seed))

@@ -16,6 +16,10 @@ integrator: null        # semi_implicit, rk4 or euler (null: the run's timing.ev
 compile: null           # torch.compile the closed loop: true, false, auto (null: the run's trainer.compile)
 check_convergence: null # rerun every controller at 2 dt (or dt/2) and flag a headline metric that moves > 1 % (null: the run's timing.eval.check)
 overwrite: false        # true: write into an output dir that already holds an evaluation (it is replaced)
+dry_run: false          # true: print what the evaluation would run and its estimated time, then stop (writes nothing)
+progress: true          # a progress bar over the scenarios, with the estimate printed before it starts
+jobs: 1                 # runs= evaluated in this many processes at once (after the first, which fills the cache)
+cache_dir: outputs/cache/optimal  # optimal rows kept by fingerprint (plant, reference, numerics) and reused (null: none)
 optimal:                # the optimal row (best open-loop input on the exact plant, fnn_torch.eval.optimal); null: none
   max_iterations: 30    # Gauss-Newton iterations at most
   tolerance: 0.001      # stop when the mean relative loss improvement over 3 iterations is below this

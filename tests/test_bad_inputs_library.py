@@ -437,7 +437,10 @@ def test_huge_lr_is_caught_before_anything_logs_the_weights():
 # evaluation: a diverging controller is recorded, the others go on
 # ---------------------------------------------------------------------------------------------
 class _NanWhenJoint1Held(Controller):
-    """A PD law that outputs NaN once joint 1's reference velocity is exactly zero (the coupling rollouts)."""
+    """A PD law that outputs NaN where joint 1's reference velocity is exactly zero (the coupling rollouts).
+
+    Per batch element, as every controller acts: the evaluation runs the coupling rollouts as batch elements of
+    the main one (fnn_torch.eval.evaluation.run_side_by_side)."""
 
     dof, dt = 2, 2e-3
 
@@ -446,7 +449,7 @@ class _NanWhenJoint1Held(Controller):
 
     def __call__(self, state, ref, meas):
         u = 100.0 * (ref[0] - meas[0]) + 10.0 * (ref[1] - meas[1])
-        held = (ref[1][..., 1] == 0).all()
+        held = ref[1][..., 1:] == 0
         return torch.where(held, torch.full_like(u, math.nan), u), state, {}
 
 

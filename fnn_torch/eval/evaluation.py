@@ -20,6 +20,7 @@ import math
 
 import torch
 
+from ..control.bank import ControllerBank
 from ..control.registry import role
 from ..sim.plant import Plant, randomize_plant
 from ..sim.reference import Reference
@@ -27,10 +28,12 @@ from ..sim.rollout import SimulationError, Trajectory, resolve_timing, simulate
 from ..sim.timing import Timing
 from . import metrics as M
 from . import optimal as O
+from .cache import OptimalCache, optimal_key
 from .optimal import optimal_input
 from .task import HOMES, Scenario, check_limits, home_pose, scenario_applies, scenario_plant, scenario_reference
 
-__all__ = ["Scenario", "scenario_reference", "run_controllers", "trajectory_metrics", "evaluate_scenario",
+__all__ = ["Scenario", "scenario_reference", "run_controllers", "run_side_by_side", "side_by_side",
+           "trajectory_metrics", "evaluate_scenario",
            "robustness_grid", "format_table", "finished_controllers", "divergence_reason", "DEFAULT_TABLE_METRICS",
            "GRID_AXES", "HOMES", "home_pose", "scenario_plant", "mean_rmse", "check_limits", "status", "verdict",
            "scenario_applies", "convergence_step", "CONVERGENCE_METRICS", "CONVERGENCE_TOLERANCE"]
@@ -104,6 +107,70 @@ def run_controllers(plant: Plant, controllers: dict, reference: Reference, **rol
         return {name: simulate(plant, ctrl, reference, **rollout) for name, ctrl in controllers.items()}
 
 
+def side_by_side(plant: Plant, rollout: dict) -> bool:
+    """Whether controllers may share one rollout on ``plant`` (:class:`~fnn_torch.control.bank.ControllerBank`):
+    nothing is drawn per batch element (no sensor noise, no disturbance) and no initial state is given."""
+    return (plant.sensor_noise == 0 and plant.velocity_noise == 0 and plant.disturbance is None
+            and rollout.get("q0") is None and rollout.get("qd0") is None)
+
+
+def run_side_by_side(plant: Plant, controllers: dict, references: list[Reference], *, tiled_plant=None,
+                     **rollout) -> dict[str, list[Trajectory] | tuple[SimulationError, int]]:
+    """Every controller on every reference, as one batched rollout where :func:`side_by_side` allows.
+
+    Returns ``{name: [trajectory per reference]}``, or for a controller that diverged ``{name: (error, i)}``
+    with ``i`` the reference it diverged on. The references share shape (T, B, n). ``tiled_plant(k)``, for a
+    batched plant of B arms, gives the plant of ``k`` copies of those arms side by side (default: ``plant``
+    itself, which must then be one arm). A divergence is attributed by rerunning that controller alone, so
+    its error is the one a solo rollout gives, and the others go on together. With noise or a disturbance
+    every controller runs by itself on every reference (each then sees the same noise sequence).
+    """
+    out: dict = {}
+    batched = side_by_side(plant, rollout) and (tiled_plant is not None or plant.batch_shape in ((), (1,)))
+    pending = dict(controllers)
+    while batched and len(pending) * len(references) > 1:
+        names = list(pending)
+        B = references[0].q.shape[1]
+        bank = ControllerBank([pending[n] for n in names], [B * len(references)] * len(names))
+        ref = Reference(references[0].t, *(torch.cat([getattr(r, f) for _ in names for r in references], 1)
+                                           for f in ("q", "qd", "qdd")))
+        shared = plant if tiled_plant is None else tiled_plant(len(names) * len(references))
+        try:
+            with torch.no_grad():
+                traj = simulate(shared, bank, ref, **rollout)
+        except SimulationError as exc:
+            if exc.batch is None:
+                raise
+            name = names[bank.block(exc.batch)]
+            out[name] = _alone(plant, pending.pop(name), references, rollout)
+            continue
+        for name, own in zip(names, bank.split(traj)):
+            out[name] = [_block(own, i, B) for i in range(len(references))]
+        return {n: out[n] for n in controllers}
+    for name, ctrl in pending.items():
+        out[name] = _alone(plant, ctrl, references, rollout)
+    return {n: out[n] for n in controllers}
+
+
+def _alone(plant, controller, references, rollout):
+    """One controller, one rollout per reference: its trajectories, or (the first error, its reference)."""
+    trajs = []
+    for i, ref in enumerate(references):
+        try:
+            with torch.no_grad():
+                trajs.append(simulate(plant, controller, ref, **rollout))
+        except SimulationError as exc:
+            return exc, i
+    return trajs
+
+
+def _block(traj: Trajectory, i: int, B: int) -> Trajectory:
+    """Batch elements [i B, (i + 1) B) of ``traj``: the i-th reference of one controller's block."""
+    fields = {f.name: getattr(traj, f.name)[:, i * B:(i + 1) * B] for f in dataclasses.fields(traj)
+              if f.name not in ("t", "info")}
+    return Trajectory(t=traj.t, **fields, info={k: v[:, i * B:(i + 1) * B] for k, v in traj.info.items()})
+
+
 def _actuator_limit(plant: Plant) -> torch.Tensor:
     lim = plant.torque_limit
     if plant.mode == "servo":
@@ -161,8 +228,8 @@ def _undefined(names, dof: int) -> dict[str, list[None]]:
 
 
 def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, timing: Timing | None = None,
-                      optimal: dict | None = None, optimal_cache: dict | None = None, convergence: bool = False,
-                      **rollout) -> dict:
+                      optimal: dict | None = None, optimal_cache=None, convergence: bool = False,
+                      progress=None, **rollout) -> dict:
     """Metrics of every controller on ``scenario`` (plant payload applied here).
 
     ``timing`` is the evaluation's :class:`~fnn_torch.sim.timing.Timing` (the config's ``timing.eval``), or
@@ -178,9 +245,13 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, ti
     (same metrics; the coupling index, which would need one optimisation per joint, is None),
     ``result["optimal"] = {"iterations", "converged", "tolerance", "method", "warm_start"}``
     (warm_start: "flat" or the name of the controller whose input started it), its status and its
-    trajectory. None (default): no row. ``optimal_cache``: a dict shared by evaluations of the same
-    plant and scenario (the seeds of one experiment): the row is computed once per scenario name and
-    reused, since it depends on the plant and the reference only.
+    trajectory. None (default): no row. ``optimal_cache``: an :class:`~fnn_torch.eval.cache.OptimalCache`
+    (or a plain dict) shared by evaluations: the row is computed once per :func:`~fnn_torch.eval.cache.optimal_key`
+    (plant, reference, numerics, options) and reused, since it depends on nothing a controller learns.
+
+    Every controller runs on the same arm, so they share one batched rollout (:func:`run_side_by_side`; the
+    coupling rollouts are batch elements of it too). ``progress(part)``, where given, is called as each part
+    finishes: ``"rollouts"``, ``"check"`` (the convergence rollouts), ``"optimal <k>"`` (Gauss-Newton iteration k).
 
     ``convergence=True`` runs every controller again at :func:`convergence_step` of ``timing.dt`` and adds
     ``result["convergence"] = {"dt", "check_dt", "tolerance", "controllers": {name: {"change", "where",
@@ -201,30 +272,34 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, ti
     ref = scenario_reference(scenario, r.dof, timing.control_dt, r.dtype, r.device, robot=r)
     result = {"scenario": scenario.name, "robot": r.name, "controllers": {}}
     trajs, diverged = {}, {}
-    for name, ctrl in controllers.items():
+    coupling = scenario.coupling and r.dof > 1
+    references = [ref, *(_held(ref, j) for j in range(r.dof) if coupling)]  # the coupling rollouts: joint j alone
+    runs = run_side_by_side(plant, controllers, references, timing=timing, **rollout)
+    _report(progress, "rollouts")
+    for name, run in runs.items():
         result["controllers"][name] = None  # keeps the order; a diverged controller's Nones come below
-        context = ""
-        try:
-            traj = run_controllers(plant, {name: ctrl}, ref, timing=timing, **rollout)[name]
-            values = trajectory_metrics(traj, plant, scenario.step)
-            if scenario.coupling and r.dof > 1:
-                ci = []
-                for j in range(r.dof):
-                    context = f"coupling rollout, joint {j} moving alone"
-                    alone = run_controllers(plant, {name: ctrl}, _held(ref, j), timing=timing, **rollout)[name]
-                    others = [i for i in range(r.dof) if i != j]
-                    amp = (ref.q[..., others].amax(0) - ref.q[..., others].amin(0)).amax(-1) / 2  # (B,)
-                    ci.append(M.coupling_index(traj.error[..., j], alone.error[..., j], amp))
-                values["coupling_index"] = torch.stack(ci, -1)
-        except SimulationError as exc:
+        if isinstance(run, tuple):
+            exc, i = run
+            context = f"coupling rollout, joint {i - 1} moving alone" if i else ""
             diverged[name] = divergence_reason(name, scenario.name, exc, context)
             continue
+        traj = run[0]
+        values = trajectory_metrics(traj, plant, scenario.step)
+        if coupling:
+            ci = []
+            for j, alone in enumerate(run[1:]):
+                others = [i for i in range(r.dof) if i != j]
+                amp = (ref.q[..., others].amax(0) - ref.q[..., others].amin(0)).amax(-1) / 2  # (B,)
+                ci.append(M.coupling_index(traj.error[..., j], alone.error[..., j], amp))
+            values["coupling_index"] = torch.stack(ci, -1)
         result["controllers"][name] = M.summarize(values)
         trajs[name] = traj
     if convergence:
         _add_convergence(result, trajs, scenario, plant, ref, controllers, timing, rollout)
+        _report(progress, "check")
     if optimal is not None:
-        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), timing, rollout, optimal_cache)
+        _add_optimal(result, trajs, diverged, scenario, plant, ref, dict(optimal), timing, rollout, optimal_cache,
+                     None if progress is None else (lambda k, loss: progress(f"optimal {k}")))
     if diverged:
         names = _metric_names(scenario, plant, ref)
         for name in diverged:
@@ -233,6 +308,11 @@ def evaluate_scenario(scenario: Scenario, plant: Plant, controllers: dict, *, ti
     _add_status(result, ref)
     result["trajectories"] = trajs
     return result
+
+
+def _report(progress, part: str) -> None:
+    if progress is not None:
+        progress(part)
 
 
 def _timing(timing: Timing | None, rollout: dict, where: str) -> Timing:
@@ -250,31 +330,39 @@ def _add_convergence(result, trajs, scenario, plant, ref, controllers, timing: T
     check = timing.replace(dt=convergence_step(dt, timing.control_dt))
     check_dt = check.dt
     out = {}
-    for name in trajs:
-        try:
-            traj = run_controllers(plant, {name: controllers[name]}, ref, timing=check, **rollout)[name]
-            change, where = _metric_change(result["controllers"][name],
-                                           M.summarize(trajectory_metrics(traj, plant, scenario.step)))
-        except SimulationError:
+    runs = run_side_by_side(plant, {n: controllers[n] for n in trajs if n in controllers}, [ref], timing=check,
+                            **rollout)
+    for name, run in runs.items():
+        if isinstance(run, tuple):
             change, where = math.inf, f"diverged at dt = {check_dt:g} s"
+        else:
+            change, where = _metric_change(result["controllers"][name],
+                                           M.summarize(trajectory_metrics(run[0], plant, scenario.step)))
         out[name] = {"change": change, "where": where, "converged": change <= CONVERGENCE_TOLERANCE}
     result["convergence"] = {"dt": dt, "check_dt": check_dt, "tolerance": CONVERGENCE_TOLERANCE, "controllers": out}
 
 
-def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, timing: Timing, rollout, cache=None) -> None:
+def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, timing: Timing, rollout, cache=None,
+                 progress=None) -> None:
     """The optimal row, warm-started from the input of the controller with the lowest mean RMSE."""
     rmse = mean_rmse({n: v for n, v in result["controllers"].items() if n in trajs})
     start = min(rmse, key=rmse.get) if rmse else None
     initial = {k: rollout[k] for k in ("q0", "qd0", "seed") if k in rollout}
     result["controllers"][OPTIMAL] = None
+    key = optimal_key(plant, ref, timing, options, initial)
+    hit = (cache.get(key, ref.q.dtype, ref.q.device) if isinstance(cache, OptimalCache)
+           else None if cache is None else cache.get(key))
     try:
-        if cache is not None and scenario.name in cache:
-            found, start = cache[scenario.name]
+        if hit is not None:
+            found, start = hit
         else:
             found = optimal_input(plant, ref, dt=timing.dt, control_dt=timing.control_dt, integrator=timing.integrator,
-                                  warm_start=None if start is None else trajs[start].u, **initial, **options)
-            if cache is not None:
-                cache[scenario.name] = (found, start)
+                                  warm_start=None if start is None else trajs[start].u, progress=progress, **initial,
+                                  **options)
+            if isinstance(cache, OptimalCache):
+                cache.put(key, found, start)
+            elif cache is not None:
+                cache[key] = (found, start)
     except SimulationError as exc:
         diverged[OPTIMAL] = divergence_reason(OPTIMAL, scenario.name, exc)
         defaults = O.optimal_input.__kwdefaults__
@@ -302,12 +390,13 @@ def _add_status(result: dict, ref: Reference) -> None:
 
 
 def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, *, timing: Timing | None = None,
-                    **rollout) -> dict:
+                    progress=None, **rollout) -> dict:
     """The grid payload × friction scale × inertia scale, every point one batch element of one rollout.
 
     ``grid``: ``{axis: [values]}`` for each of :data:`GRID_AXES`. Returns the evaluate_scenario
     layout (no trajectories) plus ``"grid": {"points": [{axis: value}], "rmse": {name: [per
-    point, mean over joints]}}``. A controller that diverges at any grid point is listed under
+    point, mean over joints]}}``; every controller at every point is one batch element of one rollout
+    (:func:`run_side_by_side`). A controller that diverges at any grid point is listed under
     ``"diverged"`` (the reason names the point), has ``None`` metrics and no ``grid["rmse"]``
     entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly none). ``timing`` (or its
     parts in ``rollout``) as in :func:`evaluate_scenario`.
@@ -318,7 +407,8 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
                          f"it needs {', '.join(GRID_AXES)}")
     axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
     points = torch.cartesian_prod(*(torch.tensor(v, dtype=torch.float64) for v in axes.values()))  # (P, 3)
-    batched = randomize_plant(plant, points.shape[0], values={k: points[:, i] for i, k in enumerate(axes)})
+    P = points.shape[0]
+    batched = randomize_plant(plant, P, values={k: points[:, i] for i, k in enumerate(axes)})
     timing = _timing(timing, rollout, "robustness_grid")
     ref = scenario_reference(scenario, plant.dof, timing.control_dt, plant.robot.dtype, plant.robot.device,
                              batch=points.shape[0], robot=plant.robot)
@@ -326,14 +416,18 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
     result = {"scenario": scenario.name, "robot": plant.robot.name, "controllers": {},
               "grid": {"points": point_dicts, "rmse": {}}}
     diverged = {}
-    for name, ctrl in controllers.items():
+    tiled = lambda k: randomize_plant(plant, P * k, values={ax: points[:, i].repeat(k)  # noqa: E731
+                                                            for i, ax in enumerate(axes)})
+    runs = run_side_by_side(batched, controllers, [ref], tiled_plant=tiled, timing=timing, **rollout)
+    _report(progress, "rollouts")
+    for name, run in runs.items():
         result["controllers"][name] = None
-        try:
-            traj = run_controllers(batched, {name: ctrl}, ref, timing=timing, **rollout)[name]
-        except SimulationError as exc:
+        if isinstance(run, tuple):
+            exc = run[0]
             point = f"grid point {point_dicts[exc.batch]}" if exc.batch is not None else ""
             diverged[name] = divergence_reason(name, scenario.name, exc, point)
             continue
+        traj = run[0]
         values = trajectory_metrics(traj, batched)
         result["controllers"][name] = M.summarize(values)
         result["grid"]["rmse"][name] = values["rmse"].mean(-1).tolist()  # per grid point, mean over joints

@@ -20,22 +20,37 @@ from matplotlib.colors import LogNorm  # noqa: E402
 from ..control.fuzzy import FNGS, SETS  # noqa: E402
 
 __all__ = ["plot_membership_functions", "plot_control_surface", "plot_gain_maps", "plot_trajectory", "plot_comparison",
-           "plot_gains", "plot_fn_output", "plot_robustness", "save_figure"]
+           "plot_gains", "plot_fn_output", "plot_robustness", "save_figure", "rendered", "DPI"]
+
+
+DPI = 110  # of the PNGs (and of the images TensorBoard gets from rendered())
 
 
 def save_figure(fig, path: str | Path | None) -> None:
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
+        fig.savefig(path, dpi=DPI, bbox_inches="tight")
+
+
+def rendered(fig) -> np.ndarray:
+    """(H, W, 3) uint8: the figure as last drawn by :func:`_finish` (no second rendering; TensorBoard's
+    ``add_image(..., dataformats="HWC")`` takes it where ``add_figure`` would draw the figure again)."""
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
 def _finish(fig, path: str | Path | None, title: str = ""):
-    """The figure titled (when ``title``), laid out, saved to ``path`` (when given) and returned."""
+    """The figure titled (when ``title``), laid out, drawn once at :data:`DPI`, written to ``path`` (when given)
+    from that drawing, and returned (:func:`rendered` gives the same pixels without drawing it again)."""
     if title:
         fig.suptitle(title)
+    fig.set_dpi(DPI)
     fig.tight_layout()
-    save_figure(fig, path)
+    fig.canvas.draw()
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        plt.imsave(path, np.asarray(fig.canvas.buffer_rgba()))
     return fig
 
 

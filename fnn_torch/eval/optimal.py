@@ -219,6 +219,7 @@ def optimal_input(
     q0: torch.Tensor | None = None,
     qd0: torch.Tensor | None = None,
     seed: int = 0,
+    progress=None,
 ) -> OptimalResult:
     """The open-loop input within the actuator limits that minimises mean e² on the exact plant.
 
@@ -226,8 +227,9 @@ def optimal_input(
     controllers' rows' values); ``warm_start`` (T, B, n) an input sequence to start from besides the
     flat one (the better of the two wins); ``method`` one of :data:`METHODS`; stopping by
     ``max_iterations``, ``tolerance``, ``window`` and ``rmse_floor`` (rad) as in the module
-    docstring; ``q0``/``qd0``/``seed`` passed to the final rollout. See the module docstring for
-    what the result bounds.
+    docstring; ``q0``/``qd0``/``seed`` passed to the final rollout. ``progress(iteration, loss)``, where given, is
+    called after each Gauss-Newton iteration (evaluate.py's progress bar). See the module docstring for what the
+    result bounds.
     """
     if not isinstance(reference, Reference):
         raise ValueError(f"reference must be a fnn_torch.sim.reference.Reference, got {type(reference).__name__}")
@@ -280,7 +282,7 @@ def optimal_input(
         raise SimulationError(f"optimal_input: the plant diverged under every warm start ({', '.join(starts)})")
 
     traj, iterations, converged, history = opt.gauss_newton(best, max_iterations, float(tolerance), window,
-                                                            float(rmse_floor))
+                                                            float(rmse_floor), progress)
     u = traj.u.detach()
     if same:  # the same plant: this rollout is what the playback of u gives, bit for bit
         final = dataclasses.replace(traj.detach(), info={})
@@ -327,7 +329,7 @@ class _Optimiser:
         return old <= 0 or (old - history[-1]) / old < tolerance * window
 
     # -- Gauss-Newton (box-DDP) --------------------------------------------------------------
-    def gauss_newton(self, traj, max_iterations, tolerance, window, floor):
+    def gauss_newton(self, traj, max_iterations, tolerance, window, floor, progress=None):
         T, B, n = traj.q.shape
         history = [self.loss(traj)]
         rho, iterations, converged = RHO_START, 0, self._stop(history, tolerance, window, floor)
@@ -359,6 +361,8 @@ class _Optimiser:
             traj = trial
             history.append(loss)
             converged = self._stop(history, tolerance, window, floor)
+            if progress is not None:
+                progress(iterations, loss)
         return traj, iterations, converged, history
 
     def linearize(self, q, qd, z):

@@ -10,25 +10,32 @@ Rendering the results is :mod:`fnn_torch.eval.report`'s.
 
 from __future__ import annotations
 
+import math
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
 
+from ..control.bank import ControllerBank
 from ..control.registry import role
 from ..eval import figures
-from ..eval.evaluation import GRID_AXES, evaluate_scenario, robustness_grid
-from ..eval.task import scenario_applies, scenario_reference
+from ..eval.cache import OptimalCache, optimal_key
+from ..eval.evaluation import GRID_AXES, convergence_step, evaluate_scenario, robustness_grid
+from ..eval.task import scenario_applies, scenario_plant, scenario_reference
 from ..schema import ConfigError
+from ..sim.plant import randomize_plant
+from ..sim.reference import Reference
 from ..sim.rollout import simulate
 from .checkpoint import CheckpointError, load_checkpoint
-from .config import validate, validate_scenario
+from .config import check_scenario_size, validate, validate_scenario
 from .experiment import Experiment, build_scenario, eval_timing
 from .rundir import RUN_SECTIONS, config_diff, load_controllers, read_run_dir, run_experiment
 
-__all__ = ["Run", "resolve_runs", "evaluate_run", "evaluate_runs", "CONFIDENCE", "SEED_FREE_KEYS"]
+__all__ = ["Run", "resolve_runs", "evaluate_run", "evaluate_runs", "CONFIDENCE", "SEED_FREE_KEYS", "Part", "plan",
+           "describe_plan", "Progress", "PROBE_STEPS"]
 
 CONFIDENCE = 0.95  # of the intervals over seeds
 # Training keys in which the runs of one experiment may differ: the seed, and how a run used the machine.
@@ -51,6 +58,7 @@ class Run:
     skipped: list[str]  # why the others were skipped (scenario=all)
     optimal: dict | None = None  # options of the optimal row (evaluation.OPTIMAL_OPTIONS), None: no row
     convergence: bool = False  # rerun every controller at the check step (evaluation.convergence_step)
+    source: tuple = ()  # prepare()'s arguments: another process rebuilds the run from them (evaluate.py jobs=)
 
 
 # -- the runs of run_dir=, checkpoint= or runs= -----------------------------------------------------
@@ -147,6 +155,7 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict, scenario_dir: Path) -> R
     scenarios, skipped = [], []
     for sc_cfg in scenario_configs(cfg, scenario_dir):
         scenario, msg = build_scenario({**sc_cfg, "horizon": cfg["horizon"] or sc_cfg["horizon"]}), None
+        check_scenario_size(scenario, sc_cfg.get("grid"), exp, timing, cfg, len(controllers))  # before any rollout
         if not scenario_applies(scenario.robot, exp.robot.name):
             msg = (f"scenario {scenario.name} is defined for robot {scenario.robot}, but the run is for "
                    f"{exp.robot.name!r} (override scenario.robot=null to run it anyway)")
@@ -164,26 +173,157 @@ def prepare(cfg: dict, ckpt_dir: Path, train_cfg: dict, scenario_dir: Path) -> R
     check = cfg["check_convergence"]
     convergence = train_cfg["timing"]["eval"]["check"] if check is None else check
     return Run(ckpt_dir.parent, ckpt_dir, train_cfg, exp, status, controllers, rollout, scenarios, skipped,
-               cfg["optimal"], convergence)
+               cfg["optimal"], convergence, (cfg, ckpt_dir, train_cfg, scenario_dir))
+
+
+# -- what it will cost --------------------------------------------------------------------------------
+PROBE_STEPS = 20  # control steps of the probe rollout that measures a scenario's cost per control step
+
+
+@dataclass
+class Part:
+    """One scenario of one run as evaluate.py will run it: its rollouts, and their estimated cost."""
+
+    scenario: str
+    steps: int  # control steps of the scenario's reference
+    batch: int  # batch elements of its one side-by-side rollout (controllers x references x arms)
+    check_steps: int  # control steps of the convergence rollouts (0: no check)
+    optimal: str | None  # "cached", "to compute" or None (no optimal row)
+    seconds: float  # estimated for the rollouts, from the probe
+    check_seconds: float  # estimated for the convergence rollouts (the optimal row is not estimated)
+
+    @property
+    def total(self) -> float:
+        return self.seconds + self.check_seconds
+
+
+def plan(run: Run, cache: OptimalCache | None = None, probe: bool = True) -> list[Part]:
+    """What evaluating ``run`` costs, scenario by scenario, before any of it runs.
+
+    The cost per control step is measured by a :data:`PROBE_STEPS`-step rollout of the scenario's own batch
+    (every controller side by side; well under a second each); ``probe=False`` leaves the estimate at 0.
+    """
+    parts = []
+    plant, timing = run.exp.plant, run.rollout["timing"]
+    r = plant.robot
+    for scenario, grid in run.scenarios:
+        arms = 1
+        if grid:
+            arms = math.prod(len(grid[k]) for k in GRID_AXES)
+        ref = scenario_reference(scenario, r.dof, timing.control_dt, r.dtype, r.device, robot=r)
+        T = ref.q.shape[0]
+        refs = 1 + (r.dof if scenario.coupling and r.dof > 1 and not grid else 0)
+        batch = len(run.controllers) * refs * arms
+        check = 0 if grid or not run.convergence else T
+        optimal = None
+        if run.optimal is not None and not grid:
+            key = _optimal_key(run, scenario, ref)
+            optimal = "cached" if cache is not None and key in cache else "to compute"
+        per_step = _probe(run, scenario, grid, ref, refs, arms) if probe else 0.0
+        check_dt = convergence_step(timing.dt, timing.control_dt)  # the check integrates at check_dt
+        parts.append(Part(scenario.name, T, batch, check, optimal, per_step * T,
+                          per_step * check * timing.dt / check_dt))
+    return parts
+
+
+def _optimal_key(run: Run, scenario, ref) -> str:
+    initial = {k: run.rollout[k] for k in ("q0", "qd0", "seed") if k in run.rollout}
+    return optimal_key(scenario_plant(scenario, run.exp.plant), ref, run.rollout["timing"], dict(run.optimal), initial)
+
+
+def _probe(run: Run, scenario, grid, ref, refs: int, arms: int) -> float:
+    """Seconds per control step of the scenario's side-by-side rollout, from a short one (eager)."""
+    k = min(PROBE_STEPS, ref.q.shape[0])
+    width = len(run.controllers) * refs * arms
+    short = Reference(ref.t[:k], *(x[:k].repeat(1, width, 1) for x in (ref.q, ref.qd, ref.qdd)))
+    plant = scenario_plant(scenario, run.exp.plant)
+    if grid:
+        plant = randomize_plant(plant, short.q.shape[1], values={ax: torch.full((short.q.shape[1],), float(grid[ax][0]))
+                                                                 for ax in GRID_AXES})
+    bank = ControllerBank(list(run.controllers.values()), [refs * arms] * len(run.controllers))
+    rollout = {**run.rollout, "compile": False}
+    with torch.no_grad():
+        simulate(plant, bank, Reference(short.t[:2], short.q[:2], short.qd[:2], short.qdd[:2]), **rollout)  # warm-up
+        start = time.perf_counter()
+        simulate(plant, bank, short, **rollout)
+    return (time.perf_counter() - start) / k
+
+
+def describe_plan(runs: list[Run], plans: list[list[Part]]) -> list[str]:
+    """The size report printed before an evaluation starts (and all that ``dry_run=true`` prints)."""
+    lines = []
+    total = 0.0
+    for run, parts in zip(runs, plans):
+        lines.append(f"run {run.path} ({len(run.controllers)} controllers: {', '.join(run.controllers)})")
+        for p in parts:
+            check = f" + {p.check_steps} at the check step" if p.check_steps else ""
+            opt = f"; optimal row {p.optimal}" if p.optimal else ""
+            lines.append(f"  {p.scenario}: one rollout of batch {p.batch}, {p.steps} control steps{check}{opt}; "
+                         f"about {p.total:.0f} s")
+            total += p.total
+    todo = sum(p.optimal == "to compute" for parts in plans[:1] for p in parts)
+    cached = sum(p.optimal == "cached" for parts in plans for p in parts)
+    opt = (f"; plus {todo} optimal row(s) to compute (up to {runs[0].optimal['max_iterations']} Gauss-Newton "
+           f"iterations each), {cached} cached" if runs[0].optimal is not None and (todo or cached) else "")
+    lines.append(f"estimate: about {_duration(total)} for {sum(len(p) for p in plans)} scenario evaluation(s){opt} "
+                 "(measured by a short probe rollout of each; compile time not included)")
+    return lines
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+class Progress:
+    """A tqdm bar over the estimated seconds of every scenario part; the optimal row's iterations as its postfix."""
+
+    def __init__(self, plans: list[list[Part]], enabled: bool = True):
+        from tqdm import tqdm
+        total = sum(p.total for parts in plans for p in parts) or None
+        self.bar = tqdm(total=total, unit="s", desc="evaluate", disable=not enabled,
+                        bar_format="{desc}{percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s est. "
+                                   "[{elapsed}<{remaining}{postfix}]")
+        self.part: Part | None = None
+
+    def start(self, run_index: int, part: Part) -> None:
+        self.part = part
+        self.bar.set_description(f"evaluate run {run_index + 1} {part.scenario}")
+        self.bar.set_postfix_str("")
+
+    def __call__(self, what: str) -> None:
+        p = self.part
+        if what == "rollouts":
+            self.bar.update(p.seconds)
+        elif what == "check":
+            self.bar.update(p.check_seconds)
+        elif what.startswith("optimal"):
+            self.bar.set_postfix_str(f"optimal row, iteration {what.split()[-1]}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 # -- evaluating them --------------------------------------------------------------------------------
-def evaluate_run(run: Run, fig_dir: Path | None = None, writer=None, optimal_cache: dict | None = None) -> list[dict]:
+def evaluate_run(run: Run, fig_dir: Path | None = None, writer=None, optimal_cache=None,
+                 progress: Progress | None = None, run_index: int = 0, parts: list[Part] | None = None) -> list[dict]:
     """Every scenario of ``run``: one result per scenario (evaluation.evaluate_scenario's layout).
 
     Figures go to ``fig_dir`` and RMSE scalars and figures to ``writer`` (a TensorBoard SummaryWriter), where
-    given. ``optimal_cache`` shares the optimal rows between the seeds of one experiment (one optimisation per
-    scenario).
+    given. ``optimal_cache`` (an :class:`~fnn_torch.eval.cache.OptimalCache`) shares the optimal rows between
+    runs, seeds and processes. ``progress`` (with the run's ``parts`` from :func:`plan`) shows how far it is.
     """
     if run.status:
         print(f"note: {run.path} is {run.status}; evaluating the checkpoints it has")
     results = []
-    for scenario, grid in run.scenarios:
+    for i, (scenario, grid) in enumerate(run.scenarios):
+        if progress is not None:
+            progress.start(run_index, parts[i])
         if grid:
-            result = _robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir)
+            result = _robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir, progress)
         else:
             result = evaluate_scenario(scenario, run.exp.plant, run.controllers, optimal=run.optimal,
-                                       optimal_cache=optimal_cache, convergence=run.convergence, **run.rollout)
+                                       optimal_cache=optimal_cache, convergence=run.convergence, progress=progress,
+                                       **run.rollout)
             if fig_dir is not None:
                 _scenario_figures(scenario, result, run.exp.plant, run.controllers, run.rollout, fig_dir, writer)
         trajectories = result.pop("trajectories", None) or {}
@@ -196,16 +336,56 @@ def evaluate_run(run: Run, fig_dir: Path | None = None, writer=None, optimal_cac
     return results
 
 
-def evaluate_runs(runs: list[Run], fig_dir: Path | None = None, writer=None) -> list[dict]:
+def evaluate_runs(runs: list[Run], fig_dir: Path | None = None, writer=None, optimal_cache=None,
+                  progress: Progress | None = None, plans: list[list[Part]] | None = None, jobs: int = 1) -> list[dict]:
     """Every run evaluated as by itself (figures and ``writer`` for the first only): aggregate_runs' input,
-    ``[{"run_dir", "seed", "status", "scenarios": [result]}]``."""
-    per_run, cache = [], {}  # one optimal row per scenario: it depends on the plant and reference, not the seed
-    for i, run in enumerate(runs):
-        print(f"evaluating run {i + 1}/{len(runs)} (seed {run.config['seed']}): {run.path}")
-        results = evaluate_run(run, fig_dir if i == 0 else None, writer if i == 0 else None, cache)
-        per_run.append({"run_dir": str(run.path), "seed": run.config["seed"], "status": run.status,
-                        "scenarios": results})
+    ``[{"run_dir", "seed", "status", "scenarios": [result]}]``. The optimal rows are computed once (they do not
+    depend on the seed) and shared through ``optimal_cache`` (a fresh in-memory one by default).
+
+    ``jobs > 1``: the first run here (it fills the cache and draws the figures), then the others in ``jobs``
+    processes at once, one torch thread each; each process reads the optimal rows from the cache's directory
+    (without one it computes them again). The results are those of a serial evaluation.
+    """
+    cache = OptimalCache() if optimal_cache is None else optimal_cache
+    per_run = []
+    parallel = jobs > 1 and len(runs) > 2
+    for i, run in enumerate(runs[:1] if parallel else runs):
+        if progress is None:
+            print(f"evaluating run {i + 1}/{len(runs)} (seed {run.config['seed']}): {run.path}")
+        results = evaluate_run(run, fig_dir if i == 0 else None, writer if i == 0 else None, cache, progress, i,
+                               None if plans is None else plans[i])
+        per_run.append(_run_entry(run, results))
+    if parallel:
+        per_run += _in_processes(runs[1:], cache.directory, jobs, progress, None if plans is None else plans[1:])
     return per_run
+
+
+def _in_processes(runs: list[Run], cache_dir, jobs: int, progress, plans) -> list[dict]:
+    """``runs`` evaluated in a pool of ``jobs`` spawned processes; the entries in the order of ``runs``."""
+    import concurrent.futures as futures
+    import multiprocessing
+
+    pool = futures.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    with pool:
+        pending = {pool.submit(_evaluate_source, run.source, cache_dir): i for i, run in enumerate(runs)}
+        done: dict[int, list] = {}
+        for future in futures.as_completed(pending):
+            i = pending[future]
+            done[i] = future.result()
+            if progress is not None and plans is not None:
+                progress.bar.update(sum(p.total for p in plans[i]))
+    return [_run_entry(run, done[i]) for i, run in enumerate(runs)]
+
+
+def _evaluate_source(source: tuple, cache_dir) -> list[dict]:
+    """A worker: rebuild the run from what :func:`prepare` was given, then evaluate it (one torch thread)."""
+    torch.set_num_threads(1)
+    run = prepare(*source)
+    return evaluate_run(run, optimal_cache=OptimalCache(cache_dir))
+
+
+def _run_entry(run: Run, results: list[dict]) -> dict:
+    return {"run_dir": str(run.path), "seed": run.config["seed"], "status": run.status, "scenarios": results}
 
 
 def _scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, writer):
@@ -213,24 +393,26 @@ def _scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, wr
     for name, traj in trajs.items():
         path = fig_dir / f"{scenario.name}_{name}.png"
         fig = figures.plot_trajectory(traj, path=path, title=f"{scenario.name}: {name}")
-        writer.add_figure(f"{scenario.name}/{name}", fig, 0)
-    figures.plot_comparison(trajs, path=fig_dir / f"{scenario.name}_comparison.png", title=scenario.name,
-                            response=scenario.step)
+        writer.add_image(f"{scenario.name}/{name}", figures.rendered(fig), 0, dataformats="HWC")  # drawn once
+        figures.plt.close(fig)
+    close = figures.plt.close
+    close(figures.plot_comparison(trajs, path=fig_dir / f"{scenario.name}_comparison.png", title=scenario.name,
+                                  response=scenario.step))
     proposed = role("proposed")
     if proposed in trajs and "Kp" in trajs[proposed].info:
-        figures.plot_gains(trajs[proposed], path=fig_dir / f"{scenario.name}_{proposed}_gains.png")
+        close(figures.plot_gains(trajs[proposed], path=fig_dir / f"{scenario.name}_{proposed}_gains.png"))
     if scenario.payload and proposed in trajs:  # FN output with and without the payload (Fig. 12)
         ref = scenario_reference(scenario, plant.dof, rollout["timing"].control_dt, plant.robot.dtype,
                                  plant.robot.device, robot=plant.robot)
         with torch.no_grad():
             free = simulate(plant, controllers[proposed], ref, **rollout)
-        figures.plot_fn_output({"without payload": free, f"{scenario.payload:g} kg payload": trajs[proposed]},
-                               path=fig_dir / f"{scenario.name}_fn_output.png")
+        close(figures.plot_fn_output({"without payload": free, f"{scenario.payload:g} kg payload": trajs[proposed]},
+                                     path=fig_dir / f"{scenario.name}_fn_output.png"))
 
 
-def _robustness(scenario, grid, plant, controllers, rollout, fig_dir) -> dict:
+def _robustness(scenario, grid, plant, controllers, rollout, fig_dir, progress=None) -> dict:
     """The grid payload × friction × inertia, every point one batch element of one rollout."""
-    result = robustness_grid(scenario, plant, controllers, grid, **rollout)
+    result = robustness_grid(scenario, plant, controllers, grid, progress=progress, **rollout)
     axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
     if fig_dir is not None and result["grid"]["rmse"]:  # some controller finished the grid
         figures.plot_robustness(result["grid"], axes, path=fig_dir / "robustness.png")

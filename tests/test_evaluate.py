@@ -279,6 +279,7 @@ def test_case1_writes_every_output(evaluations):
         assert f"case1_sine/{name}" in acc.Tags()["images"]
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 @uses("checkpoint", "case1")
 def test_checkpoint_argument_gives_the_same_evaluation(evaluations):
     out = succeeded(evaluations, "checkpoint")

@@ -28,6 +28,8 @@ from fnn_torch.run.config import ConfigError, validate_evaluate
 SEEDS = (0, 1, 2)
 MAIN = "fnn"  # the runs' controller
 
+pytestmark = pytest.mark.slow  # a 3-seed sweep trained and evaluated (~5 min on 2 cores): run with -m slow
+
 
 def names(doc: dict) -> tuple[list[str], list[str]]:
     """(every controller of the runs' results, the baselines: all but the main one and "optimal")."""

@@ -180,6 +180,10 @@ CASES = {
     "servo_two_link_fgs_pid": lambda: ("two_link", "servo", fgs_pid("two_link", "servo")),
 }
 LOOPS = {}
+# the 10 s loops of the default suite: the proposed controller in servo mode, FF-NN + PID in torque mode, the PUMA
+# compiled (the other cases are slow: 12-32 s each on 2 busy cores)
+DEFAULT_LOOPS = {("servo_two_link_fnn", "numpy"), ("torque_two_link_ffnn_pid", "numpy"),
+                 ("torque_puma560_fnn", "numba")}
 
 
 def recorded(case: str):
@@ -189,8 +193,8 @@ def recorded(case: str):
     return LOOPS[case]
 
 
-@pytest.mark.parametrize("case, fmt", [(c, f) if f == "numpy" or c == "torque_puma560_fnn" else
-                                       pytest.param(c, f, marks=SLOW) for c in CASES for f in ("numpy", "numba")])
+@pytest.mark.parametrize("case, fmt", [(c, f) if (c, f) in DEFAULT_LOOPS else pytest.param(c, f, marks=SLOW)
+                                       for c in CASES for f in ("numpy", "numba")])
 def test_exported_step_equals_torch_over_a_10s_closed_loop(case, fmt, exports):
     steps, traj = recorded(case)
     assert steps.shape[0] == 5001 and np.isfinite(steps).all()

@@ -333,6 +333,7 @@ def closed_loop_rmse(truth, models: dict) -> dict:
                                  seed=3).error.pow(2).mean().sqrt()) for name, model in models.items()}
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_identification_removes_the_model_error_of_the_prior_in_closed_loop(identified, prior, truth):
     """From one 12 s run: closed-loop RMSE with the identified model ≤ 1.2x with the true model (the issue's
     target), and its excess over the true model's under 2 % of the prior's. The true model's RMSE is the noise

@@ -28,11 +28,21 @@ def _layer(module: str) -> int | None:
     return LAYERS.index(parts[1]) if len(parts) > 1 and parts[0] == "fnn_torch" and parts[1] in LAYERS else None
 
 
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
 def _imports(source: str, module: str) -> list[tuple[str, int]]:
     """(absolute fnn_torch module imported, line) for every import in ``source``, the module ``module``."""
     package = module.rsplit(".", 1)[0]
     found = []
-    for node in ast.walk(ast.parse(source)):
+    tree = ast.parse(source)
+    typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and _is_type_checking(block.test)
+                   for stmt in block.body for n in ast.walk(stmt)}  # `if TYPE_CHECKING:` imports never run
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
@@ -77,6 +87,8 @@ def test_the_check_sees_an_upward_import():
     errors = upward_imports(source, "fnn_torch.model.robot")
     assert len(errors) == 3 and "run is above model" in errors[0] and "eval is above model" in errors[1]
     assert upward_imports("from ..model import dynamics\nfrom . import plant\n", "fnn_torch.sim.rollout") == []
+    typing_only = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from ..run.config import Experiment\n"
+    assert upward_imports(typing_only, "fnn_torch.model.robot") == []  # annotations only: nothing runs
 
 
 def test_no_import_cycle_between_modules():

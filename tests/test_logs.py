@@ -237,6 +237,7 @@ def _servo_log(exp, path, seconds=12.0, seed=3):
     return write_log(path, log["t"], log["q"], log["u"], joints=exp.nominal.joint_names, mode=log["mode"])
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_ffnn_from_logs_matches_the_ffnn_from_the_model(tmp_path):
     """The paper's stage 1 on the bench: eq. 10's c = [1, k_v/k_p, J/k_p] from noisy logs, within 2 %."""
     config = _config("robot=one_link", "scenario=experiment_sine", f"plant.sensor_noise={NOISE}",

@@ -441,6 +441,7 @@ def test_singular_mimic_mass_matrix_is_reported_for_either_method():
             D.forward_dynamics(massless, z, z, z, method=method)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_simulate_a_mimic_robot(twin):
     """The rollout sees the independent joints only (plant and controller need nothing else)."""
     robot = twin.robot

@@ -115,6 +115,7 @@ def best_pid(plant, ref, limit):
     return best
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_torque_limit_binds_never_exceeded_and_beats_warm_start_and_tuned_pid():
     plant = make_plant(load_robot("one_link"), mode="torque")
     ref = too_fast()

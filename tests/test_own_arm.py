@@ -72,6 +72,7 @@ def test_the_example_arm_matches_pinocchio(tmp_path):
     assert 60 < abs(stretched[1]) < 70  # the shoulder's load that 12 N·m of default servo torque cannot hold
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_without_actuator_yaml_every_controller_loses_and_the_table_says_so(arm_dir):
     proc = run("train.py", *SMOKE, f"robot.name={arm_dir / 'heavy6.urdf'}", f"hydra.run.dir={arm_dir / 'no_yaml'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -83,6 +84,7 @@ def test_without_actuator_yaml_every_controller_loses_and_the_table_says_so(arm_
         "Every controller lost")[1].replace("none is better", "")
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_with_the_sized_yaml_no_joint_is_lost(arm_dir):
     sized = run("-m", "fnn_torch.model.actuators", str(arm_dir / "heavy6.urdf"))
     assert sized.returncode == 0 and (arm_dir / "heavy6.yaml").is_file(), sized.stderr

@@ -102,7 +102,7 @@ def test_simulate_equals_a_loop_of_control_step(two_link):
     assert not torch.equal(traj.q_meas, traj.q)  # the noise and the play were in the loop
 
 
-@pytest.mark.parametrize("chunk", [1, 3, 7])
+@pytest.mark.parametrize("chunk", [1, pytest.param(3, marks=pytest.mark.slow), pytest.param(7, marks=pytest.mark.slow)])
 def test_chunked_eager_path_is_the_same_computation(two_link, chunk, monkeypatch):
     """The chunk runner with a pass-through 'compiler' equals the plain loop exactly, remainder included."""
     monkeypatch.setitem(rollout.COMPILE_OPTIONS, "backend", "eager")

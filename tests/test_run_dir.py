@@ -103,7 +103,8 @@ KILLS = {
 }
 
 
-@pytest.mark.parametrize("kills", list(KILLS.values()), ids=list(KILLS))
+@pytest.mark.parametrize("kills", [k if i == 0 else pytest.param(k, marks=pytest.mark.slow)  # one in the default suite
+                                   for i, k in enumerate(KILLS.values())], ids=list(KILLS))
 def test_killed_runs_resume_to_the_uninterrupted_result(reference_run, tmp_path, kills):
     run_dir = tmp_path / "run"
     for i, kill in enumerate(kills):
@@ -146,6 +147,7 @@ def test_a_fresh_run_into_a_finished_run_dir_is_refused(reference_run, tmp_path)
     assert after == before, "the refused run touched the existing run"
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
     run_dir = tmp_path / "run"
     assert train(run_dir, "trainer.fngs.epochs=1", "trainer.pid.epochs=1").returncode == 0
@@ -172,6 +174,7 @@ def test_resuming_a_finished_run_does_nothing(reference_run):
         "resuming a finished run wrote TensorBoard events (a second hparams entry)"
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_a_stopped_run_may_resume_with_more_epochs(tmp_path):
     run_dir = tmp_path / "run"
     assert train(run_dir, "trainer.stop_after=2").returncode == 0

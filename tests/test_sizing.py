@@ -230,6 +230,7 @@ def test_joint_without_mass_is_refused():
         size_actuators(robot_from_urdf(text), samples=64)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 @pytest.mark.parametrize("seed, tree", [(0, False), (1, False), (2, True)])
 def test_random_urdfs_sized_written_and_loaded(tmp_path, seed, tree):
     """Random chains and trees from urdf_gen (unaligned axes, prismatic and continuous joints, fixed and
@@ -303,6 +304,7 @@ def test_yaml_round_trips_through_load_robot(arm_dir, sized, bare):
     torch.testing.assert_close(robot.tool_pos, bare.tool_pos, rtol=0, atol=1e-15)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_write_refuses_to_overwrite_and_force_replaces(arm_dir, tmp_path):
     path = tmp_path / "heavy_arm.urdf"
     path.write_text(heavy_arm_urdf())
@@ -351,6 +353,7 @@ def _cli(*args):
                           text=True)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_command_line(tmp_path):
     path = tmp_path / "heavy_arm.urdf"
     path.write_text(heavy_arm_urdf())
@@ -368,6 +371,7 @@ def test_command_line(tmp_path):
 
 @pytest.mark.parametrize("argv", [["{tmp}/nowhere.urdf"], ["{arm}", "--margin", "0.5"], ["{arm}", "--margin", "two"],
                                   [], ["{arm}", "--out", "{tmp}/arm.urdf"], ["{arm}", "--bogus"]])
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_command_line_errors_one_line(tmp_path, capsys, argv):
     from fnn_torch.model.sizing import main
 

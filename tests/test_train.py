@@ -438,6 +438,7 @@ def test_smoke_tensorboard(finished_smoke_run):
     assert ffnn_steps[0] == 0 and ffnn_steps[-1] == n_ffnn - 1 and ffnn_loss[-1] < ffnn_loss[0], ffnn_loss
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_fngs_loss_decreases(learning_run):
     """Stage 2 learns: on one fixed closed-loop problem (LEARNING) the logged fngs/loss falls."""
     n_ffnn, n_fngs, _ = epochs(learning_run.dir)
@@ -585,6 +586,7 @@ def test_joblib_multirun_two_seeds(tmp_path_factory):
         "two seeds trained identical FN-GS weights"
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_ffnn_pid_main_controller_keeps_its_own_checkpoint(tmp_path):
     """controller=ffnn_pid trains FF-NN + its PID into ffnn_pid.pt; the PID baseline keeps pid.pt, and the
     evaluator rebuilds the trained ablation from ffnn_pid.pt (same numbers as the end-of-training table)."""

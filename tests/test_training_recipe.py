@@ -132,6 +132,7 @@ def smoke_run(tmp_path_factory):
     return run, proc
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_the_checkpoint_holds_the_epoch_best_on_the_validation_set(smoke_run):
     run, proc = smoke_run
     data = load_checkpoint(run / "checkpoints" / "fngs.pt")

@@ -39,7 +39,7 @@ from fnn_torch.eval.claims import format_claims, paper_claims  # noqa: E402
 SIMULATION = RESULTS / "simulation"  # <scenario>/metrics.json: evaluate.py runs=<the 5-seed sweep> scenario=<scenario>
 SIM_METRICS = (("case1_sine", "rmse"), ("case1_sine", "nyquist_energy"), ("case2_decoupling", "coupling_index"),
                ("case3_step", "overshoot"), ("case3_step", "settling_time"), ("case3_step", "steady_state_error"),
-               ("case3_step", "nyquist_energy"))
+               ("case3_step", "nyquist_energy"), ("robustness", "rmse"))
 
 
 def _load(path: Path) -> dict:

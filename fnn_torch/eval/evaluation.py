@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import torch
 
@@ -109,7 +110,10 @@ def run_controllers(plant: Plant, controllers: dict, reference: Reference, **rol
 
 def side_by_side(plant: Plant, rollout: dict) -> bool:
     """Whether controllers may share one rollout on ``plant`` (:class:`~fnn_torch.control.bank.ControllerBank`):
-    nothing is drawn per batch element (no sensor noise, no disturbance) and no initial state is given."""
+    nothing is drawn per batch element (no sensor noise, no disturbance) and no initial state is given.
+    ``FNN_TORCH_SOLO_ROLLOUTS=1`` in the environment runs every controller alone (benchmarks/evaluation.py)."""
+    if os.environ.get("FNN_TORCH_SOLO_ROLLOUTS") == "1":
+        return False
     return (plant.sensor_noise == 0 and plant.velocity_noise == 0 and plant.disturbance is None
             and rollout.get("q0") is None and rollout.get("qd0") is None)
 

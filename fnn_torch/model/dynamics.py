@@ -40,9 +40,13 @@ no host synchronisation.
 from __future__ import annotations
 
 import weakref
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:  # annotations only: the model module imports this one, and registers its class (register_model)
+    from .robot import RobotModel
 
 
 __all__ = [

@@ -266,8 +266,10 @@ def upgrade_config(cfg: dict) -> dict:
     Its ``trainer.{dt, control_dt, integrator, eval_dt, eval_integrator, eval_check}`` become the
     ``timing`` section (:data:`MOVED_KEYS`; the evaluation's control period is the training one, and a run
     saved before ``eval_check`` existed had no check). Today's configs pass unchanged; one with both
-    spellings is refused in one line.
+    spellings is refused in one line. Keys added since (:data:`ADDED_KEYS`) are filled in with the value that
+    does what their absence did.
     """
+    cfg = _with_added_keys(cfg)
     trainer = cfg.get("trainer")
     old = [k for k in MOVED_KEYS if isinstance(trainer, dict) and k.split(".", 1)[1] in trainer]
     if not old:
@@ -281,6 +283,20 @@ def upgrade_config(cfg: dict) -> dict:
     evaluation = {"dt": t.get("eval_dt"), "control_dt": t.get("control_dt"), "integrator": t.get("eval_integrator"),
                   "check": t.get("eval_check", False)}
     return {**cfg, "trainer": trainer, "timing": {"train": train, "eval": evaluation}}
+
+
+# Keys added since 0.1, with the value that does what a config without them did: a saved config that lacks one
+# is read with it (so such a run resumes, and is one experiment with a run made today).
+ADDED_KEYS = {"logs.resample": False, "logs.mode": None}
+
+
+def _with_added_keys(cfg: dict) -> dict:
+    out = cfg
+    for key, value in ADDED_KEYS.items():
+        section, name = key.split(".")
+        if isinstance(out.get(section), dict) and name not in out[section]:
+            out = {**out, section: {**out[section], name: value}}
+    return out
 
 
 def _check_timing(t: dict) -> None:

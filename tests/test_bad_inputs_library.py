@@ -541,3 +541,31 @@ def test_format_table_undefined_metric():
     table = format_table(result, ["rmse", "settling_time"])
     rows = table.splitlines()[3:]
     assert rows[0] == "| a | **0.1** | n/a | n/a | nan |" and rows[1] == "| b | 0.2 | **0.3** | **1** | **2** |", table
+
+
+# -- found by an independent probe ------------------------------------------------------------------
+@pytest.mark.parametrize("text, expected", [
+    ("evil: !!python/object/apply:os.system ['touch {marker}']\n", "is not a config this package wrote"),
+    ("{{{: [\n", "is not a config this package wrote"),
+    ("- a list\n", "holds list, not a config mapping"),
+])
+def test_a_damaged_run_config_is_one_line_and_runs_nothing(tmp_path, text, expected):
+    from fnn_torch.run.rundir import read_run_dir
+    from fnn_torch.schema import ConfigError
+
+    marker = tmp_path / "ran"
+    (tmp_path / "run" / ".hydra").mkdir(parents=True)
+    (tmp_path / "run" / ".hydra" / "config.yaml").write_text(text.replace("{marker}", str(marker)))
+    with pytest.raises(ConfigError, match=expected) as info:
+        read_run_dir(tmp_path / "run")
+    assert "\n" not in str(info.value) and not marker.exists()
+
+
+def test_a_csv_header_beyond_the_csv_field_limit_is_one_line(tmp_path):
+    from fnn_torch.learn.logs import LogError, load_logs
+
+    path = tmp_path / "long.csv"
+    path.write_text("# mode: torque\n" + "t," + "q" * 200_000 + "\n0,0\n")
+    with pytest.raises(LogError, match=r"row 2: not a CSV header") as info:
+        load_logs(path, joints=("j0",), dof=1)
+    assert "\n" not in str(info.value)

@@ -496,3 +496,25 @@ def test_kill_9_of_export_script_then_rerun(train_run, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "exported fnn" in proc.stdout and leftovers(tmp_path) == []
     load_exported(tmp_path / "cli")
+
+
+# -- found by an independent probe ------------------------------------------------------------------
+def test_an_edited_controller_py_never_runs_in_load_exported(fresh, tmp_path):
+    """load_exported checks controller.py's hash before importing it: an appended payload does not execute."""
+    marker = tmp_path / "ran"
+    with open(fresh / "controller.py", "a") as fh:
+        fh.write(f"\nimport pathlib as _p; _p.Path({str(marker)!r}).touch()\n")
+    with pytest.raises(ExportError, match=r"controller\.py: sha256 is .* it was not run"):
+        load_exported(fresh)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("bad", [["a", "b"], [0.1 + 1j, 0.0], {0: 0.1, 1: -0.05}, "0.1,0.2"],
+                         ids=["strings", "complex", "dict", "str"])
+def test_step_refuses_inputs_that_are_not_real_numbers_with_its_own_error(fresh, bad):
+    """The real-time loop catches ExportRuntimeError: every bad input raises it, never a numpy TypeError."""
+    ctrl = load_exported(fresh)
+    before = ctrl.integral.copy()
+    with pytest.raises(ctrl.ExportRuntimeError, match=r"^q must be 2 real numbers"):
+        ctrl.step(bad, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+    assert np.array_equal(ctrl.integral, before)

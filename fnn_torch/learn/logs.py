@@ -311,7 +311,10 @@ def _csv_head(path: Path) -> tuple[int, list[str], str | None]:
                                        "declare one")
                     declared = value
                 continue
-            row = next(csv.reader([line]), [])
+            try:
+                row = next(csv.reader([line]), [])
+            except csv.Error as exc:
+                raise LogError(f"log {path}, row {line_no}: not a CSV header ({exc})") from None
             if any(c.strip() for c in row):
                 return line_no, [h.strip() for h in row], declared
     raise LogError(f"log {path}: empty file (a header row t, q_<j>, u_<j>[, qd_<j>] is needed)")

@@ -655,7 +655,14 @@ class Controller:
         values = (q, qd, q_ref, qd_ref, qdd_ref)
         xs = []
         for name, x in zip(ARGUMENTS, values):
-            a = np.asarray(x, dtype=np.float64)
+            if isinstance(x, (dict, str, bytes)) or np.iscomplexobj(x):
+                raise ExportRuntimeError(f"{name} must be {self.dof} real numbers (one per joint {self.joint_names}), "
+                                         f"got {type(x).__name__}")
+            try:
+                a = np.asarray(x, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ExportRuntimeError(f"{name} must be {self.dof} real numbers (one per joint "
+                                         f"{self.joint_names}): {exc}") from None
             if a.shape != (self.dof,):
                 raise ExportRuntimeError(f"{name} must have shape ({self.dof},), one value per joint "
                                          f"{self.joint_names}, got shape {a.shape}")
@@ -1049,6 +1056,25 @@ def export_controller(controller, nominal: RobotModel, mode: str, out_dir, forma
     return out_dir
 
 
+def _check_source_hash(directory: Path, path: Path) -> None:
+    """controller.py's SHA-256 against the manifest's, before importing it (load() checks it again, but only
+    once the file has run: a check inside the file cannot protect against the file)."""
+    try:
+        manifest = json.loads((directory / "manifest.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"{directory / 'manifest.json'}: cannot be read as JSON ({exc})") from None
+    expected = (manifest.get("sha256") or {}).get("controller.py") if isinstance(manifest, dict) else None
+    if expected is None:
+        version = manifest.get("format_version", 1) if isinstance(manifest, dict) else None
+        if isinstance(version, int) and not isinstance(version, bool) and version < 2:
+            return  # an export of format 1 carries no hashes
+        raise ExportError(f"{directory / 'manifest.json'}: no sha256 of controller.py; re-export the run")
+    found = hashlib.sha256(path.read_bytes()).hexdigest()
+    if found != expected:
+        raise ExportError(f"{path}: sha256 is {found[:16]}..., expected {expected[:16]}... (manifest.json): the file "
+                          "was edited or damaged; it was not run; re-export the run")
+
+
 def load_exported(directory):
     """The ``Controller`` of an export dir, by importing its own controller.py (as a robot would).
 
@@ -1063,6 +1089,7 @@ def load_exported(directory):
     path = directory / "controller.py"
     if not path.is_file():
         raise ExportError(f"{directory} is not an export dir (no controller.py)")
+    _check_source_hash(directory, path)  # before the file runs: an edited controller.py never executes here
     spec = importlib.util.spec_from_file_location("controller", path)
     module = importlib.util.module_from_spec(spec)
     previous = sys.modules.get("controller")

@@ -119,7 +119,12 @@ class RunDir:
             if diff:
                 raise RunDirError(f"resume=true with a config that differs from the run's in {len(diff)} key(s): "
                                   + "; ".join(diff) + " (only " + ", ".join(resumable) + " may change)")
-            return data["train_state"]
+            state = data["train_state"]
+            if not isinstance(state, dict) or state.get("stage") not in STAGES:
+                stage = state.get("stage") if isinstance(state, dict) else state
+                raise CheckpointError(f"checkpoint {last}: train_state stage is {stage!r}; a run is in one of "
+                                      f"{', '.join(STAGES)} (the file was edited or is another program's)")
+            return state
         if self.has_run():
             if not overwrite:
                 raise RunDirError(f"run dir {self.path} already holds a run; resume it (resume=true), choose another "
@@ -401,8 +406,15 @@ def read_run_dir(run_dir: Path, key: str = "run_dir") -> tuple[Path, dict]:
     config_file = Path(run_dir) / ".hydra" / "config.yaml"
     if not config_file.is_file():
         raise ConfigError(f"{key} {run_dir} has no .hydra/config.yaml; is it a train.py run dir?")
-    return Path(run_dir) / "checkpoints", upgrade_config(OmegaConf.to_container(OmegaConf.load(config_file),
-                                                                                 resolve=True))
+    try:
+        data = yaml.safe_load(config_file.read_text())  # safe: a !!python tag is refused, never constructed
+    except yaml.YAMLError as exc:
+        first = " ".join(str(exc).split())[:200]
+        raise ConfigError(f"{config_file} is not a config this package wrote ({first}); is it a train.py run "
+                          "dir?") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{config_file} holds {type(data).__name__}, not a config mapping; is it a train.py run dir?")
+    return Path(run_dir) / "checkpoints", upgrade_config(OmegaConf.to_container(OmegaConf.create(data), resolve=True))
 
 
 def load_controllers(ckpt_dir: Path, exp, require_main: bool = True) -> dict:

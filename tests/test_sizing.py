@@ -201,6 +201,7 @@ def test_torque_limit_rule(sized, pinocchio_worst):
     assert sized["joints"]["shoulder"]["torque_limit"] > 120.0  # the shoulder holds 60 N m, twice over
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_arguments_scale_the_sizing(bare, sized):
     stiff = size_actuators(bare, margin=1.5, acceleration=0.5, voltage_limit=24.0, samples=256)
     for name, values in stiff["joints"].items():
@@ -254,6 +255,7 @@ def test_random_urdfs_sized_written_and_loaded(tmp_path, seed, tree):
     torch.testing.assert_close(robot.tool_rot, bare_robot.tool_rot, rtol=0, atol=1e-15)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_tool_link_when_the_last_link_is_not_on_the_last_body(tmp_path):
     """The loader's default tool is the URDF's last link only when it hangs from the last moving body;
     with the base link written last it is the last joint's child link, and the YAML names that one."""
@@ -273,6 +275,7 @@ def test_tool_link_when_the_last_link_is_not_on_the_last_body(tmp_path):
 VALUE_LINE = re.compile(r"^\s*[\w\"'.-]+:\s*[^\s#]")  # key: value (not a mapping header)
 
 
+@pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_yaml_every_value_commented(arm_dir):
     text = (arm_dir / "heavy_arm.yaml").read_text()
     value_lines = [line for line in text.splitlines() if VALUE_LINE.match(line)]

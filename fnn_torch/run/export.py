@@ -1062,7 +1062,7 @@ def _check_source_hash(directory: Path, path: Path) -> None:
     try:
         manifest = json.loads((directory / "manifest.json").read_text())
     except (OSError, ValueError) as exc:
-        raise ExportError(f"{directory / 'manifest.json'}: cannot be read as JSON ({exc})") from None
+        raise ExportError(f"{directory / 'manifest.json'} cannot be read as JSON ({exc})") from None
     expected = (manifest.get("sha256") or {}).get("controller.py") if isinstance(manifest, dict) else None
     if expected is None:
         version = manifest.get("format_version", 1) if isinstance(manifest, dict) else None

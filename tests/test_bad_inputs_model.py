@@ -131,6 +131,8 @@ CASES = [
          ("arm.urdf", "joint 'j2'", "origin rpy", "inf")),
     Case("urdf_joint_axis_nan", _bad_urdf(joint_2=_joint("j2", "a", "b", axis="nan 1 0")), ValueError,
          ("arm.urdf", "joint 'j2'", "axis", "nan")),
+    Case("urdf_joint_limit_lower_above_upper", _bad_urdf(joint_2=_joint("j2", "a", "b", lower="2")), ValueError,
+         ("arm.urdf", "joint 'j2'", "lower = 2 is above upper = 1", "lower <= upper")),
     Case("urdf_joint_limit_nan", _bad_urdf(joint_2=_joint("j2", "a", "b", lower="nan")), ValueError,
          ("arm.urdf", "joint 'j2'", "limit lower", "nan")),
     Case("urdf_inertial_origin_xyz_inf", _bad_urdf(link_b=_link("b", xyz="0 -inf 0")), ValueError,

@@ -622,6 +622,10 @@ def _check_urdf(urdf, where: str) -> list:
                 value = getattr(j.limit, key, None)
                 if value is not None and math.isnan(float(value)):
                     raise ValueError(f"{where}: joint {j.name!r} limit {key} = nan; must be a number")
+            lo, hi = getattr(j.limit, "lower", None), getattr(j.limit, "upper", None)
+            if j.type in ("revolute", "prismatic") and lo is not None and hi is not None and float(lo) > float(hi):
+                raise ValueError(f"{where}: joint {j.name!r} limit lower = {float(lo):g} is above upper = "
+                                 f"{float(hi):g}; give lower <= upper")
     for link in urdf.links:
         inertial = link.inertial
         if inertial is None:

@@ -64,6 +64,14 @@ _LOG = ErrorLog("FNN_SHIPPED_REPORT", "max errors vs pinocchio (as shipped)", AB
 assert_close = _LOG.assert_close
 
 
+def agree_with_pinocchio(tag: str, robot, p, q, qd, qdd) -> None:
+    """Inverse dynamics, mass matrix, gravity and bias torques at one state against Pinocchio's (``p``)."""
+    assert_close(f"{tag}_rnea", D.inverse_dynamics(robot, T(q), T(qd), T(qdd)), p.rnea(q, qd, qdd))
+    assert_close(f"{tag}_crba", D.mass_matrix(robot, T(q)), p.crba(q))
+    assert_close(f"{tag}_gravity", D.gravity_torques(robot, T(q)), p.gravity(q))
+    assert_close(f"{tag}_bias", D.bias_torques(robot, T(q), T(qd)), p.nle(q, qd))
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _report():
     yield
@@ -118,10 +126,7 @@ def test_shipped_urdf_vs_pinocchio(shipped):
     rng = np.random.default_rng([seed, 1])
     for _ in range(3):
         q, qd, qdd = p.random_state(rng)
-        assert_close("shipped_rnea", D.inverse_dynamics(robot, T(q), T(qd), T(qdd)), p.rnea(q, qd, qdd))
-        assert_close("shipped_crba", D.mass_matrix(robot, T(q)), p.crba(q))
-        assert_close("shipped_gravity", D.gravity_torques(robot, T(q)), p.gravity(q))
-        assert_close("shipped_bias", D.bias_torques(robot, T(q), T(qd)), p.nle(q, qd))
+        agree_with_pinocchio("shipped", robot, p, q, qd, qdd)
         tau = p.rnea(q, qd, qdd)
         for method in ("aba", "crba"):
             assert_close(f"shipped_fd_{method}", D.forward_dynamics(robot, T(q), T(qd), T(tau), method=method),
@@ -505,10 +510,7 @@ def test_erd_loaded_agree_with_pinocchio(rel, erd):
     p = pin_twin(robot, path)
     rng = np.random.default_rng([sorted(ERD).index(rel), 2])
     q, qd, qdd = p.random_state(rng)
-    assert_close("erd_rnea", D.inverse_dynamics(robot, T(q), T(qd), T(qdd)), p.rnea(q, qd, qdd))
-    assert_close("erd_crba", D.mass_matrix(robot, T(q)), p.crba(q))
-    assert_close("erd_gravity", D.gravity_torques(robot, T(q)), p.gravity(q))
-    assert_close("erd_bias", D.bias_torques(robot, T(q), T(qd)), p.nle(q, qd))
+    agree_with_pinocchio("erd", robot, p, q, qd, qdd)
     tau = p.rnea(q, qd, qdd)
     # q̈ = M⁻¹(...) is as well conditioned as M: fingers of 1e-6 kg m² on a 50 kg trunk cost digits
     cond = float(np.linalg.cond(p.crba(q)))

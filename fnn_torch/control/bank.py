@@ -29,7 +29,7 @@ import torch
 
 from ..sim.rollout import Trajectory
 
-__all__ = ["ControllerBank"]
+__all__ = ["ControllerBank", "batch_slice"]
 
 
 class ControllerBank:
@@ -91,10 +91,14 @@ class ControllerBank:
         """One trajectory per controller: its batch block, and its own diagnostics under their own names."""
         out = []
         for i in range(len(self.controllers)):
-            a, b = self.offsets[i], self.offsets[i + 1]
-            fields = {f.name: getattr(traj, f.name)[:, a:b] for f in dataclasses.fields(traj)
-                      if f.name not in ("t", "info")}
             prefix = f"{i}/"
             info = {k[len(prefix):]: v for k, v in traj.info.items() if k.startswith(prefix)}
-            out.append(Trajectory(t=traj.t, **fields, info=info))
+            out.append(batch_slice(traj, self.offsets[i], self.offsets[i + 1], info))
         return out
+
+
+def batch_slice(traj: Trajectory, a: int, b: int, info: dict | None = None) -> Trajectory:
+    """Batch elements [a, b) of ``traj``; its diagnostics sliced alike, or ``info`` (already per block) as given."""
+    fields = {f.name: getattr(traj, f.name)[:, a:b] for f in dataclasses.fields(traj) if f.name not in ("t", "info")}
+    info = {k: v[:, a:b] for k, v in traj.info.items()} if info is None else info
+    return Trajectory(t=traj.t, **fields, info=info)

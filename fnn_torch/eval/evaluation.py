@@ -21,7 +21,7 @@ import os
 
 import torch
 
-from ..control.bank import ControllerBank
+from ..control.bank import ControllerBank, batch_slice
 from ..control.registry import role
 from ..sim.plant import Plant, randomize_plant
 from ..sim.reference import Reference
@@ -149,7 +149,7 @@ def run_side_by_side(plant: Plant, controllers: dict, references: list[Reference
             out[name] = _alone(plant, pending.pop(name), references, rollout)
             continue
         for name, own in zip(names, bank.split(traj)):
-            out[name] = [_block(own, i, B) for i in range(len(references))]
+            out[name] = [batch_slice(own, i * B, (i + 1) * B) for i in range(len(references))]  # reference i
         return {n: out[n] for n in controllers}
     for name, ctrl in pending.items():
         out[name] = _alone(plant, ctrl, references, rollout)
@@ -166,13 +166,6 @@ def _alone(plant, controller, references, rollout):
         except SimulationError as exc:
             return exc, i
     return trajs
-
-
-def _block(traj: Trajectory, i: int, B: int) -> Trajectory:
-    """Batch elements [i B, (i + 1) B) of ``traj``: the i-th reference of one controller's block."""
-    fields = {f.name: getattr(traj, f.name)[:, i * B:(i + 1) * B] for f in dataclasses.fields(traj)
-              if f.name not in ("t", "info")}
-    return Trajectory(t=traj.t, **fields, info={k: v[:, i * B:(i + 1) * B] for k, v in traj.info.items()})
 
 
 def _actuator_limit(plant: Plant) -> torch.Tensor:

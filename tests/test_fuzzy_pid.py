@@ -38,7 +38,7 @@ from fnn_torch.control.fuzzy_pid import FuzzyGainPID, build_fgs_pid
 from fnn_torch.model.actuators import ServoLoop
 from fnn_torch.run.serialization import controller_from_dict, controller_to_dict
 from fnn_torch.sim.plant import make_plant
-from fnn_torch.sim.reference import sine, time_grid
+from fnn_torch.sim.reference import sine, step, time_grid
 from fnn_torch.sim.rollout import simulate
 
 F64 = torch.float64
@@ -297,6 +297,83 @@ def test_traces_into_one_graph_under_torch_compile():
 
 
 # ---------------------------------------------------------------------------------------------
+# The incremental integral (z = ∫ K_i e dt)
+# ---------------------------------------------------------------------------------------------
+def test_incremental_state_is_the_sum_of_ki_e_dt_and_u_carries_it_unscaled():
+    """Along random errors: z_{k+1} = z_k + K_i(e_k, ė_k) e_k T (summed here), u_k = q_d + K_p e + z_k + K_d ė."""
+    ctrl = _controller(feedforward="position", integral="incremental", integral_limit=math.inf)
+    gen = torch.Generator().manual_seed(3)
+    state, z = ctrl.init_state((4,)), torch.zeros(4, 2, dtype=F64)
+    for _ in range(30):
+        q_d, qd_d = torch.randn(4, 2, generator=gen, dtype=F64), torch.randn(4, 2, generator=gen, dtype=F64)
+        q = q_d - 0.05 * torch.randn(4, 2, generator=gen, dtype=F64)
+        qd = qd_d - 0.5 * torch.randn(4, 2, generator=gen, dtype=F64)
+        with torch.no_grad():
+            u, state, info = ctrl(state, (q_d, qd_d, torch.zeros_like(q)), (q, qd))
+        e, ed = q_d - q, qd_d - qd
+        kp, ki, kd, _ = _gains(ctrl, e, ed)
+        torch.testing.assert_close(u, q_d + kp * e + z + kd * ed, rtol=1e-13, atol=1e-14)
+        assert torch.equal(info["Ki"], ki)
+        z = z + ki * e * 2e-3
+        torch.testing.assert_close(state["integral"], z, rtol=1e-13, atol=1e-16)
+
+
+def test_incremental_and_positional_agree_while_the_gains_hold_and_differ_by_the_hidden_term_when_they_move():
+    """In one saturated corner only (PB, PB) fires: both forms give K_i ∫e. Moving the error to the ZO row changes
+    K_i; the positional u then jumps by ΔK_i ∫e (the hidden gain), the incremental one does not (bumpless)."""
+    inc = _controller(integral="incremental", integral_limit=math.inf)
+    pos = _controller(integral="positional", integral_limit=math.inf)
+    corner_e, corner_ed = torch.tensor([[0.2, 0.3]], dtype=F64), torch.tensor([[2.0, 3.0]], dtype=F64)  # > e_M, ė_M
+    zero = torch.zeros(1, 2, dtype=F64)
+    si, sp = inc.init_state((1,)), pos.init_state((1,))
+    with torch.no_grad():
+        for _ in range(20):
+            ui, si, _ = inc.compensate(si, corner_e, corner_ed)
+            up, sp, _ = pos.compensate(sp, corner_e, corner_ed)
+        torch.testing.assert_close(ui, up, rtol=1e-13, atol=0)
+        _, ki_corner, _, _ = inc.scheduled_gains(corner_e, corner_ed)
+        torch.testing.assert_close(si["integral"], ki_corner * sp["integral"], rtol=1e-13, atol=0)
+        small = torch.full((1, 2), 1e-12, dtype=F64)  # the ZO row: the rules' K_i changes here
+        _, ki_zero, _, _ = inc.scheduled_gains(small, small)
+        ui, _, _ = inc.compensate(si, small, small)
+        up, _, _ = pos.compensate(sp, small, small)
+    assert bool(torch.all((ki_zero - ki_corner).abs() > 1.0))  # the scheduling moved K_i
+    torch.testing.assert_close(ui, si["integral"], rtol=1e-9, atol=1e-12)  # the integral part did not jump
+    torch.testing.assert_close(up - ui, (ki_zero - ki_corner) * sp["integral"], rtol=1e-9, atol=1e-12)
+
+
+def test_incremental_state_is_clamped_at_the_weakest_integral_gains_reach():
+    ctrl = _controller(integral="incremental", integral_limit=0.01)
+    kp_min, _, _, kd_max = ctrl.ranges.detach()
+    bound = 0.01 * kp_min**2 / (5.0 * kd_max)  # max α = 5
+    torch.testing.assert_close(ctrl.integral_gain_floor.detach(), kp_min**2 / (5.0 * kd_max), rtol=1e-15, atol=0)
+    state, e = ctrl.init_state((2,)), torch.tensor([[0.3, 0.3], [-0.3, -0.3]], dtype=F64)
+    with torch.no_grad():
+        for _ in range(200):
+            _, state, _ = ctrl.compensate(state, e, torch.zeros_like(e))
+    torch.testing.assert_close(state["integral"], torch.stack([bound, -bound]), rtol=1e-15, atol=0)
+
+
+def test_the_configured_form_has_a_bounded_training_gradient_where_the_papers_overflows(table2_servo, two_link):
+    """The conf/controller/fgs_pid.yaml ranges, full BPTT through 1 s of 0.5 rad steps on the Table 2 servo
+    (training's RK4 at 2 ms): the positional law's gradient overflows (1e43-1e57 on stage 2's batches), the
+    incremental one's is bounded (0.002-0.26 there)."""
+    section = yaml.safe_load((CONF / "controller" / "fgs_pid.yaml").read_text())
+    assert section["integral"] == "incremental"
+    t = time_grid(1.0, 2e-3)
+    ref = step(t, batch=1, dof=2, amplitude=[0.5, -0.4], start=0.1)
+    norms = {}
+    for form in ("incremental", "positional"):
+        ctrl = build_fgs_pid({**section, "integral": form}, two_link, "servo", 2e-3, kd_max=0.174)
+        run = simulate(table2_servo, ctrl, ref, dt=2e-3, control_dt=2e-3, integrator="rk4", check_finite=False)
+        grads = torch.autograd.grad(run.error.pow(2).mean(), list(ctrl.parameters()))
+        norms[form] = float(torch.cat([g.flatten() for g in grads]).norm())
+    print(f"[measured] full-BPTT gradient norm: {norms}")
+    assert norms["incremental"] < 10.0
+    assert not norms["positional"] < 1e6  # inf or NaN count as overflowed
+
+
+# ---------------------------------------------------------------------------------------------
 # Closed loop
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
@@ -427,6 +504,7 @@ def test_yaml_section_builds_the_ranges_it_states(two_link):
     ({"defuzzification": "centroid"}, r'unknown defuzzification "centroid"; choose one of singleton, paper'),
     ({"integral_limit": 0.0}, r"integral_limit must be > 0"),
     ({"output_limit": -1.0}, r"output_limit must be > 0 or None"),
+    ({"integral": "velocity"}, r'unknown integral "velocity"; choose one of positional, incremental'),
 ])
 def test_bad_arguments_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):

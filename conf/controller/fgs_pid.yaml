@@ -8,5 +8,6 @@ gains:                      # initial gain ranges, per plant mode
 error_scale: 0.05       # rad, e_M: |e| at which e is NB/PB (memberships saturate beyond)
 rate_scale: 0.5         # rad/s, e_dot_M: same for e_dot = qd_d - qd (the paper's first difference is e_dot dt)
 defuzzification: singleton  # singleton (Small = 0, Big = 1) or paper (logarithmic Small/Big output sets)
-integral_limit: 1.0     # rad s, anti-windup clamp of the integral of e
+integral_limit: 0.03    # rad s, anti-windup clamp of the integral of e (incremental: of z, at this x the weakest K_i; docs "Baselines")
+integral: incremental   # incremental: z = int K_i e dt (bumpless); positional: K_i int e (the paper's law, loses the step)
 kd_max: auto            # cap of K_d (both ends of its range); auto: half the 2 ms ZOH loop's flip limit (as the FN-GS's k_v)

@@ -35,6 +35,16 @@ Departures from the paper, for a differentiable manipulator baseline:
 * the firing strength is the product ``μ_ij = A_i(e) B_j(ė)`` where the paper's reasoning takes
   the minimum: the product has a gradient from both inputs everywhere, and with these
   triangular sets Σ μ_ij = 1 (each input's memberships are renormalised only against rounding);
+* the integral in one of two forms (``integral``), as the FN-GS's (:mod:`fnn_torch.control.fuzzy`):
+  ``"positional"`` (the paper's law above: the state is ∫e and the scheduled K_i multiplies all of it) or
+  ``"incremental"`` (``u = u_ff + K_p e + z + K_d ė`` with ``z = ∫ K_i(t) e dt``, the bumpless
+  gain-scheduled integrator; the state is z). The two agree while the gains are constant. In the
+  positional form a K_i that the rules move by a factor of ten (``K_p²/(α K_d)``: 52 /s at a large
+  error, 4.8 /s at rest with the default ranges) moves ``K_i ∫e`` by as much, a hidden proportional and
+  derivative gain of ``∫e ∂K_i/∂e`` that a step's start-up makes larger than the PID gains themselves:
+  the default ranges then lose a 0.5 rad step and the full-BPTT gradient of a training batch is 1e45 (the
+  incremental form: 0.02). z is clamped at ``integral_limit · K_i,min`` (the positional clamp's reach at
+  the weakest integral gain the rules can give, ``K_p,min² / (max α · K_d,max)``), per joint;
 * ``K_p,min``, ``K_p,max - K_p,min``, ``K_d,min``, ``K_d,max - K_d,min``, ``e_M`` and ``ė_M`` are
   learnable, each ``w²`` (never negative; ``K_d,min``, ``e_M`` and ``ė_M`` get a floor of
   :data:`MIN_POSITIVE` so that ``K_i`` and ``e/e_M`` stay finite), per joint.
@@ -61,7 +71,8 @@ from torch import nn
 
 from ..model import dynamics
 from ..model.robot import RobotModel
-from .controllers import PID, _check_bound, _check_dt, _pid_law, bounded, bounded_inverse
+from .controllers import PID, _check_bound, _check_dt, _pid_law, bounded, bounded_inverse, integrate_error
+from .fuzzy import INTEGRAL_FORMS
 
 __all__ = ["FuzzyGainPID", "build_fgs_pid", "KP_RULES", "KD_RULES", "ALPHA_RULES", "DEFUZZIFICATIONS", "SETS"]
 
@@ -152,14 +163,16 @@ class FuzzyGainPID(nn.Module):
     integral_limit: anti-windup clamp of ∫e (rad s); output_limit: clamp of u (with conditional
         integration while saturated), None for none.
     defuzzification: ``"singleton"`` or ``"paper"`` (see the module docstring).
+    integral: ``"positional"`` (the paper's ``K_i ∫e``) or ``"incremental"`` (``z = ∫ K_i e dt``, clamped at
+        ``integral_limit`` times :attr:`integral_gain_floor`; see the module docstring).
 
-    State: ``{"integral": ∫e}`` (..., n). ``info``: the scheduled ``Kp``, ``Ki``, ``Kd`` and ``alpha``,
+    State: ``{"integral": ∫e}`` (..., n), z in the incremental form. ``info``: the scheduled ``Kp``, ``Ki``, ``Kd`` and ``alpha``,
     each (..., n).
     """
 
     def __init__(self, kp=(1.0, 2.0), kd=None, *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float,
                  feedforward: str = "none", integral_limit: float = math.inf, output_limit: float | None = None,
-                 defuzzification: str = "singleton", kd_max: float | None = None):
+                 defuzzification: str = "singleton", kd_max: float | None = None, integral: str = "positional"):
         super().__init__()
         if not (isinstance(dof, int) and not isinstance(dof, bool) and dof >= 1):
             raise ValueError(f"dof must be a positive integer, got {dof!r}")
@@ -168,11 +181,14 @@ class FuzzyGainPID(nn.Module):
         if defuzzification not in DEFUZZIFICATIONS:
             raise ValueError(f'unknown defuzzification "{defuzzification}"; '
                              f'choose one of {", ".join(DEFUZZIFICATIONS)}')
+        if integral not in INTEGRAL_FORMS:
+            raise ValueError(f'unknown integral "{integral}"; choose one of {", ".join(INTEGRAL_FORMS)}')
         if not integral_limit > 0:
             raise ValueError(f"integral_limit must be > 0, got {integral_limit}")
         if output_limit is not None and not output_limit > 0:
             raise ValueError(f"output_limit must be > 0 or None, got {output_limit}")
         self.dof, self.dt, self.feedforward, self.defuzzification = dof, _check_dt(dt), feedforward, defuzzification
+        self.integral = integral
         self.integral_limit, self.output_limit = float(integral_limit), output_limit
         self.kd_max = _check_bound(kd_max, "kd_max")
         if kd is None:  # (0.1, 0.2) s, inside the cap (a checkpoint's weights replace it on loading)
@@ -198,7 +214,8 @@ class FuzzyGainPID(nn.Module):
 
     def model_args(self) -> dict:
         return {"dof": self.dof, "dt": self.dt, "feedforward": self.feedforward, "integral_limit": self.integral_limit,
-                "output_limit": self.output_limit, "defuzzification": self.defuzzification, "kd_max": self.kd_max}
+                "output_limit": self.output_limit, "defuzzification": self.defuzzification, "kd_max": self.kd_max,
+                "integral": self.integral}
 
     # -- parameters --------------------------------------------------------------------------------
     @property
@@ -211,6 +228,12 @@ class FuzzyGainPID(nn.Module):
         if self.kd_max is not None:
             kd = bounded(kd, self.kd_max)
         return torch.cat([torch.stack([kp_min, kp_min + w2[1]]), kd])
+
+    @property
+    def integral_gain_floor(self) -> torch.Tensor:
+        """(n,): the smallest K_i the rules can give, ``K_p,min² / (max α · K_d,max)`` (units of u per rad s)."""
+        kp_min, _, _, kd_max = self.ranges
+        return kp_min * kp_min / (self.alpha_rules.max() * kd_max)
 
     @property
     def scales(self) -> torch.Tensor:
@@ -251,17 +274,33 @@ class FuzzyGainPID(nn.Module):
         return {"integral": torch.zeros(*batch_shape, self.dof, dtype=dtype, device=device)}
 
     def forward(self, state, ref, meas):
-        (q_d, qd_d, _), (q, qd) = ref, meas
-        kp, ki, kd, alpha = self.scheduled_gains(q_d - q, qd_d - qd)
-        u, state, info = _pid_law(self, kp, ki, kd, state, ref, meas, self.feedforward)
-        return u, state, dict(info, alpha=alpha)
+        return self._law(state, ref, meas, self.feedforward)
 
     def compensate(self, state, e, ed):
         """Feedback part only: K_p e + K_i ∫e + K_d ė with the scheduled gains (no feed-forward)."""
         zero = torch.zeros_like(e)
+        return self._law(state, (e, ed, zero), (zero, zero), "none")
+
+    def _law(self, state, ref, meas, feedforward: str):
+        (q_d, qd_d, _), (q, qd) = ref, meas
+        e, ed = q_d - q, qd_d - qd
         kp, ki, kd, alpha = self.scheduled_gains(e, ed)
-        u, state, info = _pid_law(self, kp, ki, kd, state, (e, ed, zero), (zero, zero), "none")
-        return u, state, dict(info, alpha=alpha)
+        if self.integral == "positional":
+            u, state, info = _pid_law(self, kp, ki, kd, state, ref, meas, feedforward)
+            return u, state, dict(info, alpha=alpha)
+        z = state["integral"]  # z = ∫ K_i e dt already carries the integral gain
+        u = torch.addcmul(kp * e + z, kd, ed)
+        if feedforward == "position":
+            u = u + q_d
+        high = low = None
+        if self.output_limit is not None:
+            high, low = u >= self.output_limit, u <= -self.output_limit
+            u = torch.clamp(u, -self.output_limit, self.output_limit)
+        z = integrate_error(z, ki * e, self.dt, math.inf, high, low)
+        if math.isfinite(self.integral_limit):  # |z| ≤ integral_limit · K_i,min: the positional clamp's weakest reach
+            bound = self.integral_limit * self.integral_gain_floor.to(z.dtype)
+            z = torch.maximum(torch.minimum(z, bound), -bound)
+        return u, {"integral": z}, {"Kp": kp, "Ki": ki, "Kd": kd, "alpha": alpha}
 
 
 def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
@@ -286,4 +325,4 @@ def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,
     return FuzzyGainPID(kp, kd, error_scale=section["error_scale"], rate_scale=section["rate_scale"], dof=nominal.dof,
                         dt=dt, feedforward="position" if mode == "servo" and not feedback_only else "none",
                         integral_limit=section["integral_limit"], defuzzification=section["defuzzification"],
-                        kd_max=kd_max)
+                        kd_max=kd_max, integral=section["integral"])

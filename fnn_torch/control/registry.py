@@ -144,6 +144,7 @@ class FGSPIDSection:
     defuzzification: str = one_of(DEFUZZIFICATIONS)
     integral_limit: float = positive()
     kd_max: Optional[Any] = _bound_rule("the cap of K_d")  # added later: runs saved without it had none
+    integral: str = one_of(INTEGRAL_FORMS, default="positional")  # added later: runs saved without it had this
 
 
 @dataclass
@@ -321,7 +322,8 @@ PARTS: dict[str, Part] = {
                              "kd_max": ("number", "None")}, required=("dof", "dt", "feedforward"),
                 rebuild=_rebuild_pid, kernel=2),
     "fgs_pid": Part(FuzzyGainPID, {"dof": ("integer",), "dt": ("number",), "feedforward": ("string",), **_LIMITS,
-                                   "defuzzification": ("string",), "kd_max": ("number", "None")},
+                                   "defuzzification": ("string",), "kd_max": ("number", "None"),
+                                   "integral": ("string",)},
                     required=("dof", "dt", "feedforward"), kernel=3),
 }
 

@@ -90,7 +90,7 @@ MEMBERSHIPS = {"gaussian": 0, "bell": 1, "triangular": 2}  # flags[4] of the FN-
 DEFUZZIFICATIONS = {"singleton": 0, "paper": 1}  # flags[4] of the fuzzy gain-scheduled PID
 COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u_fb, RNEA(q, q̇, u_fb)
 # flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on;
-# flags[8]: the FN-GS's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
+# flags[8]: the FN-GS's or the fuzzy PID's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
 INTEGER_ARRAYS = ("flags", "parents", "prismatic", "coordinate")  # int64 in params.npz; the others float64
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
                  "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
@@ -303,6 +303,9 @@ def _fgs_pid(j, flags, fgs_ranges, fgs_scales, fgs_tables, e, ed, integral, scra
     kp = kp_min + (kp_max - kp_min) * kp_n
     kd = kd_min + (kd_max - kd_min) * kd_n
     ki = kp * kp / (alpha * kd)
+    row[16] = ki
+    if flags[8] == 1:  # incremental: the state z = ∫ K_i e dt carries the integral gain
+        return (kp * e + integral) + kd * ed
     return (kp * e + ki * integral) + kd * ed
 
 
@@ -327,7 +330,7 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
     e = q_ref - q, ė = q̇_ref - q̇, C = identity, M̂(q) · or RNEA(q, q̇, ·) by ``flags[5]``; a PID alone adds
     q_ref with ``flags[6]`` (servo mode).
     ``scratch[j]``: 0-13 memberships, 14 the new ∫e_j (written to ``integral`` once all is finite), 15 u_fb
-    (then C(u_fb)), 16 the FN-GS's K_i.
+    (then C(u_fb)), 16 the scheduled K_i (FN-GS, fuzzy PID).
     """
     n = len(q)
     for k in range(n):
@@ -363,6 +366,14 @@ def _step(q, qd, q_ref, qd_ref, qdd_ref, integral, u, flags, scalars, w1, w2, b1
             for r in range(9):
                 top = max(top, rule_gains[j][1][r])
             bound = limit * top if math.isfinite(limit) else math.inf
+            scratch[j][14] = _integrate(integral[j], scratch[j][16] * e_p, dt, bound, v, output_limit, limited)
+        elif flags[3] == 3 and flags[8] == 1:  # z += K_i e dt, |z| <= limit · K_p,min² / (max α · K_d,max)
+            top = 0.0
+            for i in range(7):
+                for k in range(7):
+                    top = max(top, fgs_tables[2][i][k])
+            floor = fgs_ranges[0][j] * fgs_ranges[0][j] / (top * fgs_ranges[3][j])
+            bound = limit * floor if math.isfinite(limit) else math.inf
             scratch[j][14] = _integrate(integral[j], scratch[j][16] * e_p, dt, bound, v, output_limit, limited)
         elif flags[3] != 0:
             scratch[j][14] = _integrate(integral[j], e_p, dt, limit, v, output_limit, limited)
@@ -485,7 +496,7 @@ def _manifest_flags(manifest_path, m) -> list:
     return [_code(manifest_path, FF_KINDS, "ffnn.activation", ff.get("activation")) if ff else 0,
             int(bool(ff and ff.get("all_joints"))), int(bool(ff and ff.get("bias"))), feedback, mode_flag,
             _code(manifest_path, COUPLINGS, "coupling", m.get("coupling")), int(bool(m.get("position_feedforward"))),
-            int(m.get("output_limit") is not None), int(feedback == 1 and m.get("integral") == "incremental")]
+            int(m.get("output_limit") is not None), int(feedback in (1, 3) and m.get("integral") == "incremental")]
 
 
 def _array_shapes(n, nb, flags, hidden) -> dict:
@@ -741,14 +752,14 @@ def _feedback_arrays(fb, n: int) -> tuple[dict, dict, list[int], list[float]]:
                               f'{", ".join(DEFUZZIFICATIONS)}')
         arrays.update(fgs_ranges=_np(fb.ranges), fgs_scales=_np(fb.scales),
                       fgs_tables=np.stack([_np(fb.kp_big), _np(fb.kd_big), _np(fb.alpha_rules)]))
-        options = {"feedback": part, "defuzzification": fb.defuzzification}
+        options = {"feedback": part, "defuzzification": fb.defuzzification, "integral": fb.integral}
     else:
         raise ExportError(f"feedback part {type(fb).__name__} cannot be exported; exportable: FNGS, TunablePID, "
                           "FuzzyGainPID, NoFeedback")
     options.update(integral_limit=fb.integral_limit, output_limit=limit)
     kind = FB_KINDS[part]
     mode_flag = MEMBERSHIPS[fb.membership] if kind == 1 else (DEFUZZIFICATIONS[fb.defuzzification] if kind == 3 else 0)
-    incremental = int(kind == 1 and fb.integral == "incremental")
+    incremental = int(kind in (1, 3) and fb.integral == "incremental")
     return arrays, options, [kind, mode_flag, int(limit is not None), incremental], scalars
 
 

@@ -13,6 +13,7 @@ TensorBoard under ``<run>/tb``, checkpoints under ``<run>/checkpoints``.
     python train.py trainer=smoke                     # seconds
     python train.py data=logs/                        # stage 1 on measured logs (fnn_torch/learn/logs.py)
     python train.py resume=true hydra.run.dir=outputs/train/two_link-paper_simulation/<time>
+    python train.py resume=true restart_at=fgs_pid hydra.run.dir=<run>   # that baseline (and the table) again
 """
 
 from __future__ import annotations
@@ -76,13 +77,15 @@ def train(config: dict, run_dir: Path, save_config: bool = False) -> float:
 
     # -- the run dir: locked, never clobbered, resumed only with its own config
     with RunDir(run_dir, config, exp.nominal.fingerprint()) as run:
-        progress = run.open(config["resume"], config["overwrite"], RESUMABLE_KEYS)
+        progress = run.open(config["resume"], config["overwrite"], RESUMABLE_KEYS, config["restart_at"])
         if progress["stage"] == "done":
             print(f"{run_dir} is finished; nothing to resume.\n" + (run_dir / "eval.md").read_text())
             return float("nan")
         if config["resume"]:
             print(f"resuming {run_dir} at stage {progress['stage']}, epoch {progress.get('epoch', 0)}")
-        elif save_config:  # here, after the run dir's checks, not by Hydra before them (hydra.output_subdir: null)
+        if save_config and (not config["resume"] or config["restart_at"] is not None):
+            # here, after the run dir's checks, not by Hydra before them (hydra.output_subdir: null); a restart
+            # records the config its restarted stages train with (the run's earlier checkpoints keep theirs)
             hydra_cfg = HydraConfig.get()
             save_config_dir(run_dir, config, list(hydra_cfg.overrides.task), OmegaConf.to_yaml({"hydra": hydra_cfg}))
         first = plan.first_step(progress["stage"]) + progress.get("epoch", 0)

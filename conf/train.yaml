@@ -21,6 +21,7 @@ device: cpu             # torch device: cpu or cuda
 dtype: float64          # float32 or float64
 resume: false           # continue the run dir (give it: hydra.run.dir=<run>) from checkpoints/last.pt
 overwrite: false        # true: a fresh run may replace a run already in hydra.run.dir (its outputs are deleted)
+restart_at: null        # with resume=true: run this stage and those after it again (pid, fgs_pid or eval); its baselines.<name> may differ from the run's
 experiment_name: paper_simulation  # set by the experiment file; names the run dir
 data: null              # measured logs for stage 1: a .csv/.npz file or a directory of them (format: fnn_torch/learn/logs.py); null = the model
 logs:                   # how the logs are differentiated (Savitzky-Golay) and split

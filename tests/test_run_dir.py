@@ -174,6 +174,49 @@ def test_resuming_a_finished_run_does_nothing(reference_run):
         "resuming a finished run wrote TensorBoard events (a second hparams entry)"
 
 
+def test_restart_at_trains_one_baseline_again_as_a_fresh_run_would(reference_run, tmp_path):
+    """resume=true restart_at=fgs_pid with a changed baselines.fgs_pid: the FF-NN, FN-GS and PID checkpoints are
+    kept byte for byte, the fuzzy PID is trained again to bitwise what a fresh run with that config trains, the
+    table is redone and the run's .hydra/config.yaml says what the restarted stage trained with."""
+    import shutil
+
+    import yaml
+
+    run_dir, change = tmp_path / "run", "baselines.fgs_pid.integral=positional"
+    shutil.copytree(reference_run, run_dir)
+    (run_dir / ".lock").unlink(missing_ok=True)
+    kept = {n: (run_dir / "checkpoints" / f"{n}.pt").read_bytes() for n in ("ffnn", "fngs", "pid")}
+    before = torch.load(run_dir / "checkpoints" / "fgs_pid.pt", weights_only=True)
+    assert before["model_args"]["integral"] == "incremental"  # conf/controller/fgs_pid.yaml's form
+
+    refused = train(run_dir, "resume=true", change)  # without restart_at the section may not change
+    assert refused.returncode == 1 and "baselines.fgs_pid.integral: 'incremental' -> 'positional'" in refused.stderr
+
+    proc = train(run_dir, "resume=true", "restart_at=fgs_pid", change)
+    assert proc.returncode == 0, report(proc)
+    assert "resuming" in proc.stdout and "at stage fgs_pid, epoch 0" in proc.stdout, report(proc)
+    assert {n: (run_dir / "checkpoints" / f"{n}.pt").read_bytes() for n in kept} == kept
+    after = torch.load(run_dir / "checkpoints" / "fgs_pid.pt", weights_only=True)
+    assert after["model_args"]["integral"] == "positional"
+    saved = yaml.safe_load((run_dir / ".hydra" / "config.yaml").read_text())
+    assert saved["baselines"]["fgs_pid"]["integral"] == "positional" and saved["restart_at"] == "fgs_pid"
+
+    fresh = tmp_path / "fresh"
+    assert train(fresh, change).returncode == 0
+    expected = torch.load(fresh / "checkpoints" / "fgs_pid.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(after["state_dict"][k], v) for k, v in expected.items())
+    assert (run_dir / "eval.md").read_text() == (fresh / "eval.md").read_text()
+    assert curve(run_dir, "fgs_pid/loss") == curve(fresh, "fgs_pid/loss")  # the first curve's events are gone
+
+
+def test_restart_at_needs_resume_and_a_restartable_stage(reference_run, tmp_path):
+    proc = train(tmp_path / "new", "restart_at=fgs_pid")
+    assert proc.returncode == 1 and "give resume=true" in proc.stderr, report(proc)
+    proc = train(reference_run, "resume=true", "restart_at=main")
+    line = proc.stderr.strip()
+    assert proc.returncode == 1 and "\n" not in line and "restart_at" in line and "fgs_pid" in line, line
+
+
 @pytest.mark.slow  # long: run with -m slow (the default suite stays under 10 minutes on 2 cores)
 def test_a_stopped_run_may_resume_with_more_epochs(tmp_path):
     run_dir = tmp_path / "run"

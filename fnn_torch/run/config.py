@@ -78,8 +78,14 @@ if not OmegaConf.has_resolver("robot_dir"):  # ${robot_dir:${robot.name}} in con
     OmegaConf.register_new_resolver("robot_dir", robot_dir_name)
 # Keys a resumed run may change (anything else must equal the run's own config): more epochs,
 # a later stop, and how the run shows progress or uses the machine.
-RESUMABLE_KEYS = ("resume", "overwrite", "num_threads", "trainer.fngs.epochs", "trainer.pid.epochs",
+RESUMABLE_KEYS = ("resume", "overwrite", "restart_at", "num_threads", "trainer.fngs.epochs", "trainer.pid.epochs",
                   "trainer.stop_after", "trainer.progress", "trainer.compile", "trainer.memory_budget_gb")
+
+
+# restart_at (with resume=true): the stages a finished or stopped run may run again, each tuned baseline (its
+# checkpoint name) and the final table; the stages before it keep their checkpoints (the FF-NN and the main
+# controller are what the later stages build on, so they are not restartable: train a new run for those).
+RESTARTABLE = (*(CONTROLLERS[name].checkpoint for name in TUNED_BASELINES), "eval")
 
 
 def _reference_kind(v) -> bool:
@@ -243,6 +249,7 @@ TOP_LEVEL = {
     "seed": seed_range(), "num_threads": at_least(1, optional=True),
     "device": rule(lambda v: isinstance(v, str) and v.split(":")[0] in ("cpu", "cuda", "mps"), "cpu, cuda or cuda:N"),
     "dtype": one_of(DTYPES), "resume": boolean(), "overwrite": boolean(),
+    "restart_at": one_of(RESTARTABLE, optional=True, default=None),
     "experiment_name": rule(lambda v: isinstance(v, str) and v != "", "a non-empty string"),
     "data": rule(lambda v: isinstance(v, str) and v != "",
                  "a measured log (.csv, .npz) or a directory of them (fnn_torch/learn/logs.py)", optional=True),

@@ -67,6 +67,14 @@ def _flatten(value, prefix: str = "") -> dict:
     return {prefix: value}
 
 
+def restarted_baselines(restart_at: str | None) -> list[str]:
+    """The tuned baselines (config names) that ``restart_at`` trains again: its own stage's and every later one's."""
+    if restart_at is None:
+        return []
+    first = STAGES.index(restart_at)
+    return [name for name in TUNED_BASELINES if STAGES.index(CONTROLLERS[name].checkpoint) >= first]
+
+
 def config_diff(old: dict, new: dict, ignore=()) -> list[str]:
     """``key: old -> new`` for every leaf that differs, keys in ``ignore`` (and below them) left out."""
     a, b = _flatten(old), _flatten(new)
@@ -105,25 +113,37 @@ class RunDir:
         self._lock = fd
         _LOCKED_HERE.add(self.path.absolute())
 
-    def open(self, resume: bool, overwrite: bool, resumable=()) -> dict:
-        """Lock and check the directory; returns the progress to resume from (``{"stage": "ffnn"}`` if fresh)."""
+    def open(self, resume: bool, overwrite: bool, resumable=(), restart_at: str | None = None) -> dict:
+        """Lock and check the directory; returns the progress to resume from (``{"stage": "ffnn"}`` if fresh).
+
+        ``restart_at`` (with ``resume``): a stage of :data:`STAGES` after the main controller's (a tuned
+        baseline's checkpoint name or ``eval``) from which a run that got past it runs again; the
+        ``baselines.<name>`` sections of the tuned baselines from there on may differ from the run's config.
+        """
         self.lock()
         remove_orphans(self.ckpt)
+        if restart_at is not None and not resume:
+            raise RunDirError(f"restart_at={restart_at} restarts a stage of an existing run; give resume=true and "
+                              "the run's hydra.run.dir")
         if resume:
             last = self.ckpt / "last.pt"
             if not last.is_file():
                 raise RunDirError(f"resume=true, but {last} does not exist; the run never saved a checkpoint "
                                   "(start it again without resume=true)")
             data = load_checkpoint(last, kind="last", robot=self.fingerprint)
-            diff = config_diff(upgrade_config(data["config"]), self.config, ignore=resumable)  # a 0.1 run too
+            redone = restarted_baselines(restart_at)
+            allowed = (*resumable, *(f"baselines.{name}" for name in redone))
+            diff = config_diff(upgrade_config(data["config"]), self.config, ignore=allowed)  # a 0.1 run too
             if diff:
                 raise RunDirError(f"resume=true with a config that differs from the run's in {len(diff)} key(s): "
-                                  + "; ".join(diff) + " (only " + ", ".join(resumable) + " may change)")
+                                  + "; ".join(diff) + " (only " + ", ".join(allowed) + " may change)")
             state = data["train_state"]
             if not isinstance(state, dict) or state.get("stage") not in STAGES:
                 stage = state.get("stage") if isinstance(state, dict) else state
                 raise CheckpointError(f"checkpoint {last}: train_state stage is {stage!r}; a run is in one of "
                                       f"{', '.join(STAGES)} (the file was edited or is another program's)")
+            if restart_at is not None and STAGES.index(state["stage"]) > STAGES.index(restart_at):
+                state = {"stage": restart_at, "epoch": 0}  # the checkpoints of the stages before it are kept
             return state
         if self.has_run():
             if not overwrite:

@@ -6,10 +6,12 @@ Case: conf/train.yaml as composed (Hydra's compose API): two_link, Table-2 servo
 integrator, loss and effort weight: 2 ms RK4, relative loss when this was written). With --run-dir: the run's own
 .hydra/config.yaml and its checkpoints (see ``run_config``). One thread, float64.
 1. |g| = ||∇_w L||_2 of the training loss (training.closed_loop_loss, trainer.loss, trainer.effort_weight) w.r.t.
-   every trainable weight of (a) the FN-GS inside the proposed controller and (b) the tuned PID baseline, for
+   every trainable weight of (a) the FN-GS inside the proposed controller, (b) the tuned PID baseline and (c) the
+   fuzzy gain-scheduled PID baseline (its configured integral form and, at the initial weights, the paper's
+   positional K_i ∫e when that is not the configured one), for
    truncate_every = 25, 50, 100, 250, 500 control steps and full BPTT (None), each a fresh rollout of
    rollout.simulate with the trainer's rollout options (stages.rollout_options, compile off). The batches are
-   stage 2's own (stages._training_set, epochs 0 .. N-1: seed offset 0 for the FN-GS, 50 000 for the PID).
+   stage 2's own (stages._training_set, epochs 0 .. N-1: seed offset 0 for the FN-GS, each baseline's own).
    |g| is what training's clip (trainer.clip) sees and TensorBoard logs as <name>/grad_norm.
 2. At the initial weights (what train.py starts stage 2 from: the config's gains; the FF-NN: without --run-dir
    fitted by stages.train_ffnn exactly as stage 1 of a fresh run, same seed and iterations, into a throwaway run
@@ -40,7 +42,7 @@ from pathlib import Path
 import harness
 import torch
 
-from fnn_torch.control.registry import build_pid, controller_spec
+from fnn_torch.control.registry import CONTROLLERS, build_pid, controller_spec
 from fnn_torch.learn.training import closed_loop_loss
 from fnn_torch.run import stages
 from fnn_torch.run.config import validate
@@ -52,10 +54,12 @@ from fnn_torch.sim.rollout import SimulationError, simulate, spectral_radii
 
 WINDOWS = (25, 50, 100, 250, 500, None)  # control steps between detaches; None = full BPTT
 LONG_WINDOWS = (25, 100, 500, None)  # of the 2 s variant
-SEED_OFFSETS = {"fngs": 0, "pid": 50_000}  # stages: the main controller's epochs, the PID baseline's
+SEED_OFFSETS = {"fngs": 0, "pid": CONTROLLERS["pid"].tuned.seed_offset,  # stages: the main controller's epochs,
+                "fgs_pid": CONTROLLERS["fgs_pid"].tuned.seed_offset,      # the PID baseline's, the fuzzy PID's
+                "fgs_pid_positional": CONTROLLERS["fgs_pid"].tuned.seed_offset}
 SPECTRAL_EVERY = 10  # control steps between sampled Jacobians
 RATIO_TARGET = 10.0  # max over windows of median |g| FN-GS / median |g| PID
-NAMES = {"fngs": "FN-GS", "pid": "PID"}
+NAMES = {"fngs": "FN-GS", "pid": "PID", "fgs_pid": "fuzzy PID", "fgs_pid_positional": "fuzzy PID, positional"}
 
 
 def label(K) -> str:
@@ -129,7 +133,11 @@ def weight_sets(exp, ckpt_dir: Path | None):
     ffnn.requires_grad_(False)
     initial = exp.build_controller(name, config["controller"], ffnn)
     pid = build_pid(config["baselines"]["pid"], exp.nominal, exp.plant.mode, exp.control_dt, servo=exp.plant.servo)
-    sets = [("initial", {"fngs": initial, "pid": (pid, pid)})]
+    fgs = config["baselines"]["fgs_pid"]
+    fuzzy = {"fgs_pid": exp.build_controller("fgs_pid", fgs)}  # the configured form, and the paper's own law
+    if fgs["integral"] != "positional":
+        fuzzy["fgs_pid_positional"] = exp.build_controller("fgs_pid", {**fgs, "integral": "positional"})
+    sets = [("initial", {"fngs": initial, "pid": (pid, pid), **fuzzy})]
     if ckpt_dir is not None:
         found = load_controllers(ckpt_dir, exp)
         main = found[name]
@@ -138,7 +146,10 @@ def weight_sets(exp, ckpt_dir: Path | None):
             if kind_of(m) == "ffnn":
                 m.requires_grad_(False)
         fngs = next(m for m in main.modules() if kind_of(m) == spec.kind)
-        sets.append(("trained", {"fngs": (main, fngs), "pid": (found["pid"], found["pid"])}))
+        trained = {"fngs": (main, fngs), "pid": (found["pid"], found["pid"])}
+        if "fgs_pid" in found:
+            trained["fgs_pid"] = (found["fgs_pid"], found["fgs_pid"])
+        sets.append(("trained", trained))
     return sets, source
 
 
@@ -201,7 +212,7 @@ def spectral(plant, controller, ref, options: dict, families: list[str] | None) 
 
 def measure_controller(exp, which: str, controller, trainable, batches: int, windows, options: dict, loss_kw: dict,
                        rk4_check: bool, with_spectral: bool) -> dict:
-    """Every window's gradient on ``batches`` stage-2 batches of ``which`` (fngs or pid)."""
+    """Every window's gradient on ``batches`` stage-2 batches of ``which`` (a key of :data:`NAMES`)."""
     config, task = exp.config, exp.config["task"]
     plant_for_epoch, reference_for_epoch = stages._training_set(exp, SEED_OFFSETS[which])
     mix = task["reference"]["kind"] == "scenario_mix" and task["protocol"] != "paper"

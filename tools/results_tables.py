@@ -109,6 +109,10 @@ def gradients_table() -> str:
     return _benchmark("gradients").tables(_load(BENCHMARK_RESULTS / "gradients.json"))
 
 
+def fgs_pid_clamp_table() -> str:
+    return _benchmark("fgs_pid_clamp").tables(_load(BENCHMARK_RESULTS / "fgs_pid_clamp.json"))
+
+
 def _measured(machine: dict | None) -> str:
     """One line: when, at which commit, on what, under which load the JSON was measured (what it records)."""
     machine = machine or {}
@@ -246,9 +250,19 @@ def identification_table() -> str:
 TRAINING_GRADIENTS = RESULTS / "simulation" / "training_gradients.json"
 
 
+PAUSE_S = 600.0  # s: a longer gap between two logged scalars is a stopped run resumed (or restarted) later
+
+
+def _logged_seconds(times: list[float]) -> float:
+    """Seconds from the first to the last logged scalar, less every gap over :data:`PAUSE_S`."""
+    times = sorted(times)
+    return sum(b - a for a, b in zip(times, times[1:]) if b - a <= PAUSE_S)
+
+
 def collect_gradients(sweep: Path) -> dict:
     """The logged stage-2 gradient norms (``<stage>/grad_norm``, before clipping) of every run of a sweep dir, and
-    each run's ``wall_s``: seconds from its first to its last logged scalar (the run's length, less its set-up)."""
+    each run's ``wall_s``: seconds from its first to its last logged scalar (the run's length, less its set-up),
+    less the pauses of a run stopped and resumed (``restart_at``) later; ``stage_s``: the same per stage."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     runs = []
@@ -258,9 +272,18 @@ def collect_gradients(sweep: Path) -> dict:
         tags = events.Tags()["scalars"]
         norms = {tag.split("/")[0]: [e.value for e in events.Scalars(tag)]
                  for tag in tags if tag.endswith("/grad_norm")}
-        times = [e.wall_time for tag in tags for e in events.Scalars(tag)]
-        runs.append({"run": run.name, "grad_norm": norms, "wall_s": round(max(times) - min(times), 1)})
+        times = {tag: [e.wall_time for e in events.Scalars(tag)] for tag in tags}
+        stages = {tag.split("/")[0] for tag in norms_tags(tags)}
+        stage_s = {stage: round(_logged_seconds([t for tag, ts in times.items() if tag.split("/")[0] == stage
+                                                 for t in ts]), 1) for stage in sorted(stages)}
+        runs.append({"run": run.name, "grad_norm": norms,
+                     "wall_s": round(_logged_seconds([t for ts in times.values() for t in ts]), 1),
+                     "stage_s": stage_s})
     return {"command": f"python tools/results_tables.py --collect-gradients {sweep}", "runs": runs}
+
+
+def norms_tags(tags) -> list[str]:
+    return [tag for tag in tags if tag.endswith("/grad_norm")]
 
 
 def training_gradients_table() -> str:
@@ -281,7 +304,8 @@ def training_gradients_table() -> str:
 
 
 TABLES = {"training_gradients": training_gradients_table, "claims": claims_table, "simulation": simulation_table,
-          "convergence": convergence_table, "gradients": gradients_table, "deploy": deploy_table,
+          "convergence": convergence_table, "gradients": gradients_table, "fgs_pid_clamp": fgs_pid_clamp_table,
+          "deploy": deploy_table,
           "dynamics": dynamics_table, "rollout": rollout_table, "step_ops": step_ops_table, "robots": robots_table,
           "scenarios": scenarios_table,
           "identification_fit": identification_fit_table, "identification": identification_table}

@@ -113,7 +113,8 @@ def tables(out) -> str:
     text = [f"Fuzzy PID at its initial weights on {meta['batches']} stage-2 training batch(es) of its own (B = 24, "
             f"1 s; RK4 {meta['timing']['dt'] * 1e3:g} ms; loss {meta['loss']}; full BPTT)"
             f"{' (--quick)' if meta.get('quick') else ''}:", "", harness.markdown(head, rows, left=1), "",
-            f"- lowest mean loss of the incremental form at integral_limit = {f(out.get('best_incremental_limit'), 'g')} "
+            "- lowest mean loss of the incremental form at integral_limit = "
+            f"{f(out.get('best_incremental_limit'), 'g')} "
             f"rad s; configured: {conf['integral']}, {conf['integral_limit']:g} rad s"]
     return "\n".join(text)
 

@@ -102,6 +102,25 @@ def test_robustness_worst_cell_over_the_nominal_point():
     assert row["intervals"][0]["mean"] == pytest.approx(5.0) and row["verdict"] == "does not"
 
 
+def test_robustness_no_feasible_cell_lost():
+    """Counts the cells the optimal row tracks and the proposed controller loses; an infeasible lost cell is not one."""
+    points = [{"payload": p, "friction_scale": 1.0, "inertia_scale": 1.0} for p in (0.0, 1.0, 2.0)]
+
+    def run(lost):
+        grid = {"points": points, "rmse": {"fnn": [1e-4, 1e-3, 0.2]}, "feasible": [True, True, False],
+                "lost": {"fnn": lost}}
+        return [_result("robustness", {"fnn": {"rmse": [1.0, 1.0]}}, grid=grid)]
+
+    quantity = "feasible cells the proposed controller loses (count)"
+    ok = _row(paper_claims(_metrics([run([False, False, True])] * 5), None), "issue target (robustness)", quantity)
+    assert ok["intervals"][0]["mean"] == 0 and ok["verdict"] == "holds"
+    bad = _row(paper_claims(_metrics([run([False, True, True])] * 5), None), "issue target (robustness)", quantity)
+    assert bad["intervals"][0]["mean"] == 1 and bad["verdict"] == "does not"
+    no_optimal = [[_result("robustness", {"fnn": {"rmse": [1.0, 1.0]}}, grid={"points": points, "rmse": {}})]]
+    row = _row(paper_claims(_metrics(no_optimal), None), "issue target (robustness)", quantity)
+    assert row["verdict"] == "not measured"
+
+
 def test_table_and_command_line(tmp_path, capsys):
     runs = [[_result("case1_sine", {"fnn": {"rmse": [1e-4, 1e-4]}, "pid": {"rmse": [1e-3 * (1 + 0.1 * i)] * 2}})]
             for i in range(3)]

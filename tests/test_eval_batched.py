@@ -202,3 +202,42 @@ def test_a_damaged_cache_file_is_recomputed_not_trusted(arm, monkeypatch, tmp_pa
                                  optimal_cache=OptimalCache(tmp_path))
     assert calls == [1] and result["optimal"]["iterations"] is not None
     torch.load(entry, weights_only=True)  # replaced by a whole entry again
+
+
+# -- the robustness grid's optimal row: one optimisation per cell ----------------------------------------
+def test_the_grid_optimal_row_is_each_cells_own_and_tells_the_cells_the_actuators_cannot_track():
+    """Table 2 servo, a slow 0.05 rad sine for 0.3 s; payload 0 or 30 kg (gravity alone then needs more than
+    the 12 V amplifier gives). Each cell's optimal row is the optimal_input of that arm alone, warm-started
+    from the best controller on that cell (bitwise); the light cells sit at the optimal row's floor and are
+    feasible, the heavy ones are not; 'lost' is the RMSE above standstill, per cell."""
+    from fnn_torch.eval.optimal import optimal_input
+    from fnn_torch.model.actuators import ServoLoop
+    from fnn_torch.sim.plant import randomize_plant
+
+    robot = load_robot("two_link")
+    plant = make_plant(robot, mode="servo", friction=("viscous", "stribeck"), friction_eps=0.02,
+                       stribeck_velocity=0.05, servo=ServoLoop(kp=10.0, ka=1.2, kv=2.5, voltage_limit=12.0))
+    controllers = {"pid": PID(2.0, 10.0, 0.1, dof=2, dt=2e-3, feedforward="position"),
+                   "p": PID(1.0, dof=2, dt=2e-3, feedforward="position")}
+    scenario = Scenario("grid", reference={"kind": "sine", "amplitude": 0.05, "omega": 1.0}, horizon=0.3)
+    grid = {"payload": [0.0, 30.0], "friction_scale": [1.0], "inertia_scale": [0.8]}
+    options = {"max_iterations": 15}
+    result = E.robustness_grid(scenario, plant, controllers, grid, timing=TIMING, optimal=options)
+    g = result["grid"]
+    assert g["feasible"] == [True, False]
+    assert all(r < 1e-8 for r, f in zip(g["rmse"]["optimal"], g["feasible"]) if f)  # the floor: nothing saturates
+    assert g["rmse"]["optimal"][1] > 0.1 * g["standstill"][0]
+    assert len(result["optimal"]["iterations"]) == 2
+    ref = scenario_reference(scenario, 2, TIMING.control_dt, F64, robot=plant.robot)
+    standstill = E.standstill_rmse(ref)
+    for k, point in enumerate(g["points"]):
+        arm = randomize_plant(plant, 1, values={a: torch.tensor([v], dtype=F64) for a, v in point.items()})
+        runs = {n: E.run_controllers(arm, {n: c}, ref, timing=TIMING)[n] for n, c in controllers.items()}
+        best = min(runs, key=lambda n: float(runs[n].error.pow(2).mean((0, 1)).sqrt().mean()))
+        alone = optimal_input(arm, ref, dt=TIMING.dt, control_dt=TIMING.control_dt, integrator=TIMING.integrator,
+                              warm_start=runs[best].u, **options)
+        per_joint = alone.trajectory.error.pow(2).mean((0, 1)).sqrt()
+        assert g["rmse"]["optimal"][k] == pytest.approx(float(per_joint.mean()), rel=1e-9, abs=1e-15)
+        for name in controllers:
+            rmse = runs[name].error.pow(2).mean((0, 1)).sqrt()
+            assert g["lost"][name][k] == bool((rmse > standstill).any())

@@ -324,7 +324,6 @@ def test_incremental_and_positional_agree_while_the_gains_hold_and_differ_by_the
     inc = _controller(integral="incremental", integral_limit=math.inf)
     pos = _controller(integral="positional", integral_limit=math.inf)
     corner_e, corner_ed = torch.tensor([[0.2, 0.3]], dtype=F64), torch.tensor([[2.0, 3.0]], dtype=F64)  # > e_M, ė_M
-    zero = torch.zeros(1, 2, dtype=F64)
     si, sp = inc.init_state((1,)), pos.init_state((1,))
     with torch.no_grad():
         for _ in range(20):

@@ -39,6 +39,7 @@ from fnn_torch.eval.evaluation import (
 )
 from fnn_torch.eval.optimal import OpenLoop, _box_lq, flat_input, input_box, optimal_input
 from fnn_torch.learn.training import ffnn_targets
+from fnn_torch.sim.timing import Timing
 
 F64 = torch.float64
 TC = 2e-3  # s, control period
@@ -205,6 +206,23 @@ def test_refinement_lowers_the_loss_and_stops_by_the_tolerance():
     assert rmse(found.trajectory) ** 2 == pytest.approx(h[-1], rel=1e-12)
     short = optimal_input(plant, ref, control_dt=TC, tolerance=tol, window=window, max_iterations=2, **ROLL)
     assert short.iterations == 2 and not short.converged and short.loss_history == h[:3]
+
+
+def test_the_linearisation_in_blocks_is_the_linearisation_at_once(monkeypatch):
+    """A grid's instants × arms are linearised in blocks of LINEARIZE_ELEMENTS; every interval depends only on its
+    own state and input, so the blocks give A and B of one call over all instants, to the last bit."""
+    from fnn_torch.eval import optimal as O
+
+    plant = make_plant(load_robot("two_link"), mode="torque")
+    ref = make_reference("sine", time_grid(0.05, TC), batch=3, dof=2, amplitude=0.1, omega=2.0)
+    gen = torch.Generator().manual_seed(0)
+    q, qd, z = (0.1 * torch.randn(25, 3, 2, generator=gen, dtype=F64) for _ in range(3))
+    opt = O._Optimiser(plant, ref, Timing(1e-3, TC, "rk4"), O.input_box(plant), None, None)
+    whole = opt.linearize(q, qd, z)
+    monkeypatch.setattr(O, "LINEARIZE_ELEMENTS", 7)  # 2 instants of 3 arms per block: 13 blocks
+    blocks = opt.linearize(q, qd, z)
+    assert torch.equal(whole[0], blocks[0]) and torch.equal(whole[1], blocks[1])
+    assert float(whole[1].abs().max()) > 0
 
 
 def test_box_lq_equals_dense_least_squares():

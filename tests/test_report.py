@@ -141,3 +141,26 @@ def test_entry_scripts_stay_short():
     for script in ("evaluate.py", "train.py"):
         lines = (REPO / script).read_text().count("\n")
         assert lines <= 200, f"{script} has {lines} lines; keep it <= 200 (move library logic into fnn_torch/)"
+
+
+def test_grid_report_per_cell_over_runs():
+    """A robustness result with the optimal row per cell: every cell's line, written out by hand."""
+    points = [{"payload": 0.0, "friction_scale": 1.0, "inertia_scale": 1.0},
+              {"payload": 2.0, "friction_scale": 1.0, "inertia_scale": 1.0}]
+
+    def run(fnn, lost):
+        return {"scenario": "robustness", "grid": {"points": points, "feasible": [True, False],
+                                                    "rmse": {"fnn": fnn, "optimal": [1e-10, 0.05]},
+                                                    "lost": {"fnn": lost, "optimal": [False, True]}}}
+
+    lines = report.grid_report([run([1e-4, 0.1], [False, True]), run([3e-4, 0.2], [False, True])], "fnn")
+    assert lines[2:6] == [
+        "| payload | friction_scale | inertia_scale | optimal tracks | optimal RMSE [rad] | fnn RMSE [rad] | "
+        "fnn / optimal | fnn lost |",
+        "|---:|---:|---:|---|---:|---:|---:|---|",
+        "| 0 | 1 | 1 | yes | 1e-10 | 0.0002 | 2e+06 | 0/2 |",
+        "| 2 | 1 | 1 | no | 0.05 | 0.15 | 3 | 2/2 |",
+    ]
+    assert lines[-2] == "1 of 2 cells are tracked by the optimal row; fnn loses 0 of them in some run."
+    assert report.grid_report([{"scenario": "robustness", "grid": {"points": points, "rmse": {}}}]) == []
+    assert report.grid_report([RESULT]) == []

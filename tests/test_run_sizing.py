@@ -30,6 +30,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from fnn_torch.control.registry import CONTROLLERS, build_ffnn
+from fnn_torch.eval.optimal import LINEARIZE_ELEMENTS
 from fnn_torch.eval.task import Scenario
 from fnn_torch.run import evaluate as evaluate_lib
 from fnn_torch.run.checkpoint import save_checkpoint
@@ -252,10 +253,12 @@ def test_a_robustness_grid_counts_its_points():
     with pytest.raises(ConfigError) as err:
         check_scenario_size(scenario, grid, _exp(2), TIMING_EVAL, EVALUATE, 7, available=LAPTOP)
     msg = str(err.value)
-    # 7 controllers side by side: the reference and a copy for each, and each one's trajectory
-    want = math.ceil(5001 * 1_000_000 * 2 * (3 * (1 + 7) + 7 * (RECORD_FIELDS + INFO_WORDS)) * 8)
+    # 7 controllers side by side: the reference and a copy for each, and each one's trajectory; the optimal row over
+    # every point at once (its linearisation: LINEARIZE_ELEMENTS instants x points at a time)
+    row = STEP_WORDS * BACKWARD_FACTOR * 2 * LINEARIZE_ELEMENTS / (5001 * 1_000_000) + 8 * 2 + 21
+    want = math.ceil(5001 * 1_000_000 * 2 * (3 * (1 + 7) + 7 * (RECORD_FIELDS + INFO_WORDS) + row) * 8)
     assert f"scenario robustness (10 s, 1000000 grid points) needs {format_bytes(want)}" in msg
-    assert "or the grid's points (scenario.grid)" in msg and "optimal=null" not in msg
+    assert "or the grid's points (scenario.grid), or optimal=null" in msg
 
 
 # -- the estimate against what is not the estimate ------------------------------------------------------
@@ -369,7 +372,8 @@ def test_evaluate_prepare_refuses_before_any_rollout(pid_run, monkeypatch):
     # pid, fgs_pid (not saved: absent), ctc, mrgs: 3 controllers side by side on 1 + 3 copies of the reference,
     # their 3 trajectories and 3 of the check step, and the optimal row at trainer=smoke's timing.eval.dt = 2 ms
     # (one substep)
-    row = STEP_WORDS * BACKWARD_FACTOR * 1 + 8 * 2 + 21
+    # (one substep; its linearisation holds LINEARIZE_ELEMENTS instants at once, spread over the steps)
+    row = STEP_WORDS * BACKWARD_FACTOR * 1 * LINEARIZE_ELEMENTS / 500_000_001 + 8 * 2 + 21
     need = math.ceil(500_000_001 * 2 * (3 * (1 + 6) + 6 * (RECORD_FIELDS + INFO_WORDS) + row) * 8)
     msg = str(err.value)
     assert msg.startswith(f"evaluating scenario case1_sine (1e+06 s) needs {format_bytes(need)} (5e+08 steps x 1 x "

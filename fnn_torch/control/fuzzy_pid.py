@@ -166,8 +166,8 @@ class FuzzyGainPID(nn.Module):
     integral: ``"positional"`` (the paper's ``K_i ∫e``) or ``"incremental"`` (``z = ∫ K_i e dt``, clamped at
         ``integral_limit`` times :attr:`integral_gain_floor`; see the module docstring).
 
-    State: ``{"integral": ∫e}`` (..., n), z in the incremental form. ``info``: the scheduled ``Kp``, ``Ki``, ``Kd`` and ``alpha``,
-    each (..., n).
+    State: ``{"integral": ∫e}`` (..., n), z in the incremental form. ``info``: the scheduled ``Kp``, ``Ki``, ``Kd``
+    and ``alpha``, each (..., n).
     """
 
     def __init__(self, kp=(1.0, 2.0), kd=None, *, error_scale=0.1, rate_scale=1.0, dof: int, dt: float,

@@ -130,6 +130,16 @@ def _worst_cell(result: dict, j: int):
     return max(rmse) / rmse[nominal[0]]
 
 
+def _lost_where_feasible(result: dict, j: int):
+    """How many grid cells the proposed controller loses (RMSE above standstill on a joint) that the optimal row
+    tracks (:data:`~fnn_torch.eval.evaluation.FEASIBLE_FRACTION`); None without the optimal row per cell."""
+    grid = result.get("grid") or {}
+    feasible, lost = grid.get("feasible"), (grid.get("lost") or {}).get(MAIN)
+    if feasible is None or lost is None:
+        return None
+    return float(sum(f and x for f, x in zip(feasible, lost)))
+
+
 CLAIMS = (
     Claim("Fig. 6 (case 1)", "the proposed controller tracks the 1° sine better than a PID", "simulation",
           ("case1_sine",), "RMSE proposed / tuned PID", 1.0, _on("case1_sine", _ratio(MAIN, PID, "rmse"))),
@@ -152,6 +162,9 @@ CLAIMS = (
     Claim("robustness grid", "payload, friction and inertia changes are absorbed (worst cell ≤ 2× nominal)",
           "simulation", ("robustness",), "worst grid RMSE / nominal-point RMSE (proposed)", 2.0,
           _on("robustness", lambda r, j: _worst_cell(r, j) if j == 0 else None)),
+    Claim("issue target (robustness)", "no grid cell is lost where the optimal row tracks it", "simulation",
+          ("robustness",), "feasible cells the proposed controller loses (count)", 0.5,
+          _on("robustness", lambda r, j: _lost_where_feasible(r, j) if j == 0 else None)),
     Claim("Fig. 10 (experiment)", "the FF-NN alone follows the 30° 1 Hz sine with the phase lag improved",
           "experiment", ("experiment_sine",), "|lag| FF-NN alone / |lag| tuned PID", 1.0,
           _on("experiment_sine", _ratio(FFNN_ALONE, PID, "lag", absolute=True))),

@@ -35,7 +35,8 @@ from .task import HOMES, Scenario, check_limits, home_pose, scenario_applies, sc
 
 __all__ = ["Scenario", "scenario_reference", "run_controllers", "run_side_by_side", "side_by_side",
            "trajectory_metrics", "evaluate_scenario",
-           "robustness_grid", "format_table", "finished_controllers", "divergence_reason", "DEFAULT_TABLE_METRICS",
+           "robustness_grid", "grid_arms", "cell_arm", "FEASIBLE_FRACTION", "format_table", "finished_controllers",
+           "divergence_reason", "DEFAULT_TABLE_METRICS",
            "GRID_AXES", "HOMES", "home_pose", "scenario_plant", "mean_rmse", "check_limits", "status", "verdict",
            "scenario_applies", "convergence_step", "CONVERGENCE_METRICS", "CONVERGENCE_TOLERANCE"]
 
@@ -44,6 +45,9 @@ SATURATED = 0.5  # a joint at its actuator limit more than this fraction of the 
 GRID_AXES = ("payload", "friction_scale", "inertia_scale")  # robustness grid: kg, x nominal friction, x inertia
 OPTIMAL = "optimal"  # the name of the best-achievable row (fnn_torch.eval.optimal)
 OPTIMAL_OPTIONS = ("max_iterations", "tolerance", "window", "rmse_floor", "method")  # what optimal= may set
+# A grid cell is feasible when the optimal row (the best open-loop input on that exact arm) tracks it: on every
+# joint its RMSE within this fraction of the RMSE of not moving at all (standstill_rmse, the bar for "lost").
+FEASIBLE_FRACTION = 0.01
 
 
 # A simulated number counts once halving the step moves it by less than CONVERGENCE_TOLERANCE (SPEC §10).
@@ -375,6 +379,41 @@ def _add_optimal(result, trajs, diverged, scenario, plant, ref, options, timing:
     trajs[OPTIMAL] = found.trajectory
 
 
+def _grid_optimal(result, trajs, diverged, scenario, plant, points, options, timing: Timing, rollout, cache,
+                  progress, standstill) -> None:
+    """The optimal row of every grid cell, each its own optimisation (its own stopping: one joint optimisation's
+    mean loss is ruled by the cells nobody can track, and stops the others early), warm-started from the input of
+    the controller with the lowest RMSE on that cell; cached per cell."""
+    grid = result["grid"]
+    finished = list(grid["rmse"])
+    ref = scenario_reference(scenario, plant.dof, timing.control_dt, plant.robot.dtype, plant.robot.device,
+                             robot=plant.robot)  # every cell's (the grid's is this one tiled)
+    per_cell, meta = [], []
+    for k in range(points.shape[0]):
+        arm = cell_arm(plant, grid["points"][k])
+        cell = {"controllers": {n: {"rmse": [grid["rmse"][n][k]]} for n in finished}}
+        cell_trajs = {n: batch_slice(trajs[n], k, k + 1) for n in finished}
+        cell_diverged = {}
+        report = None if progress is None else (
+            lambda it, loss, k=k: progress(f"optimal cell {k + 1}/{len(points)} {it}"))
+        _add_optimal(cell, cell_trajs, cell_diverged, scenario, arm, ref, dict(options), timing, rollout, cache,
+                     report)
+        if OPTIMAL in cell_diverged:
+            diverged[OPTIMAL] = f"{cell_diverged[OPTIMAL]} (grid point {grid['points'][k]})"
+            result[OPTIMAL] = cell[OPTIMAL]
+            return
+        per_cell.append(trajectory_metrics(cell_trajs[OPTIMAL], arm))
+        meta.append(cell[OPTIMAL])
+    values = {key: torch.cat([v[key] for v in per_cell], 0) for key in per_cell[0]}
+    result["controllers"][OPTIMAL] = M.summarize(values)
+    grid["rmse"][OPTIMAL] = values["rmse"].mean(-1).tolist()
+    grid["lost"][OPTIMAL] = (~(values["rmse"] <= standstill)).any(-1).tolist()
+    grid["feasible"] = (values["rmse"] <= FEASIBLE_FRACTION * standstill).all(-1).tolist()
+    result[OPTIMAL] = {"iterations": [m["iterations"] for m in meta], "converged": [m["converged"] for m in meta],
+                       "tolerance": meta[0]["tolerance"], "method": meta[0]["method"],
+                       "warm_start": [m["warm_start"] for m in meta]}
+
+
 def _add_status(result: dict, ref: Reference) -> None:
     bar = standstill_rmse(ref).tolist()
     gone = result.get("diverged", {})
@@ -386,37 +425,68 @@ def _add_status(result: dict, ref: Reference) -> None:
             result["status"][name] = note if result["status"][name] == "ok" else f"{result['status'][name]}; {note}"
 
 
-def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, *, timing: Timing | None = None,
-                    progress=None, **rollout) -> dict:
-    """The grid payload × friction scale × inertia scale, every point one batch element of one rollout.
-
-    ``grid``: ``{axis: [values]}`` for each of :data:`GRID_AXES`. Returns the evaluate_scenario
-    layout (no trajectories) plus ``"grid": {"points": [{axis: value}], "rmse": {name: [per
-    point, mean over joints]}}``; every controller at every point is one batch element of one rollout
-    (:func:`run_side_by_side`). A controller that diverges at any grid point is listed under
-    ``"diverged"`` (the reason names the point), has ``None`` metrics and no ``grid["rmse"]``
-    entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly none). ``timing`` (or its
-    parts in ``rollout``) as in :func:`evaluate_scenario`.
-    """
+def grid_arms(scenario: Scenario, plant: Plant, grid: dict, control_dt: float):
+    """(points, the batched plant, the reference) of a robustness grid: ``points`` the P cells as
+    ``{axis: value}`` (the Cartesian product of ``grid``'s axes, :data:`GRID_AXES`), the plant with one batch
+    element per cell, the scenario reference tiled to P elements."""
     missing = [k for k in GRID_AXES if k not in grid]
     if missing:
         raise ValueError(f"scenario {scenario.name!r}: grid lacks {', '.join(missing)}; "
                          f"it needs {', '.join(GRID_AXES)}")
     axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
     points = torch.cartesian_prod(*(torch.tensor(v, dtype=torch.float64) for v in axes.values()))  # (P, 3)
-    P = points.shape[0]
-    batched = randomize_plant(plant, P, values={k: points[:, i] for i, k in enumerate(axes)})
-    timing = _timing(timing, rollout, "robustness_grid")
-    ref = scenario_reference(scenario, plant.dof, timing.control_dt, plant.robot.dtype, plant.robot.device,
+    batched = randomize_plant(plant, points.shape[0], values={k: points[:, i] for i, k in enumerate(axes)})
+    ref = scenario_reference(scenario, plant.dof, control_dt, plant.robot.dtype, plant.robot.device,
                              batch=points.shape[0], robot=plant.robot)
-    point_dicts = [dict(zip(axes, p)) for p in points.tolist()]
+    return [dict(zip(axes, p)) for p in points.tolist()], batched, ref
+
+
+def cell_arm(plant: Plant, point: dict) -> Plant:
+    """The one arm of grid cell ``point`` (``{axis: value}``): a batch of one, as the grid's batch element."""
+    dtype = plant.robot.dtype
+    return randomize_plant(plant, 1, values={a: torch.tensor([float(v)], dtype=dtype) for a, v in point.items()})
+
+
+def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: dict, *, timing: Timing | None = None,
+                    optimal: dict | None = None, optimal_cache=None, progress=None, **rollout) -> dict:
+    """The grid payload × friction scale × inertia scale, every point one batch element of one rollout.
+
+    ``grid``: ``{axis: [values]}`` for each of :data:`GRID_AXES`. Returns the evaluate_scenario
+    layout (no trajectories) plus ``"grid": {"points": [{axis: value}], "rmse": {name: [per
+    point, mean over joints]}, "lost": {name: [per point: lost on some joint]}, "standstill": [per joint]}``;
+    every controller at every point is one batch element of one rollout (:func:`run_side_by_side`). A controller
+    that diverges at any grid point is listed under ``"diverged"`` (the reason names the point), has ``None``
+    metrics and no ``grid["rmse"]`` entry, so ``grid["rmse"]`` holds only the controllers that finished (possibly
+    none). ``timing`` (or its parts in ``rollout``) as in :func:`evaluate_scenario`.
+
+    ``optimal`` (options of :func:`~fnn_torch.eval.optimal.optimal_input`, as in :func:`evaluate_scenario`) adds
+    the optimal row over every cell at once (each cell is its own batch element of one optimisation; cached by
+    ``optimal_cache`` like a scenario's) and ``grid["feasible"]``: per cell, whether the optimal row tracks it,
+    its RMSE within :data:`FEASIBLE_FRACTION` of the standstill RMSE on every joint. A cell where even the
+    optimal row does not track is beyond what the actuators allow, not a controller's failure.
+    """
+    timing = _timing(timing, rollout, "robustness_grid")
+    point_dicts, batched, ref = grid_arms(scenario, plant, grid, timing.control_dt)
+    P = len(point_dicts)
+    points = torch.tensor([list(p.values()) for p in point_dicts], dtype=torch.float64)
+    axes = list(point_dicts[0])
+    standstill = standstill_rmse(ref)
     result = {"scenario": scenario.name, "robot": plant.robot.name, "controllers": {},
-              "grid": {"points": point_dicts, "rmse": {}}}
+              "grid": {"points": point_dicts, "rmse": {}, "lost": {}, "standstill": standstill.tolist()}}
     diverged = {}
     tiled = lambda k: randomize_plant(plant, P * k, values={ax: points[:, i].repeat(k)  # noqa: E731
                                                             for i, ax in enumerate(axes)})
     runs = run_side_by_side(batched, controllers, [ref], tiled_plant=tiled, timing=timing, **rollout)
     _report(progress, "rollouts")
+    trajs = {}
+
+    def add(name, traj):
+        values = trajectory_metrics(traj, batched)
+        result["controllers"][name] = M.summarize(values)
+        result["grid"]["rmse"][name] = values["rmse"].mean(-1).tolist()  # per grid point, mean over joints
+        result["grid"]["lost"][name] = (~(values["rmse"] <= standstill)).any(-1).tolist()  # NaN counts as lost
+        return values
+
     for name, run in runs.items():
         result["controllers"][name] = None
         if isinstance(run, tuple):
@@ -424,10 +494,11 @@ def robustness_grid(scenario: Scenario, plant: Plant, controllers: dict, grid: d
             point = f"grid point {point_dicts[exc.batch]}" if exc.batch is not None else ""
             diverged[name] = divergence_reason(name, scenario.name, exc, point)
             continue
-        traj = run[0]
-        values = trajectory_metrics(traj, batched)
-        result["controllers"][name] = M.summarize(values)
-        result["grid"]["rmse"][name] = values["rmse"].mean(-1).tolist()  # per grid point, mean over joints
+        trajs[name] = run[0]
+        add(name, run[0])
+    if optimal is not None:
+        _grid_optimal(result, trajs, diverged, scenario, plant, points, optimal, timing, rollout, optimal_cache,
+                      progress, standstill)
     if diverged:
         names = _metric_names(dataclasses.replace(scenario, step=False, coupling=False), batched, ref)
         for name in diverged:

@@ -97,9 +97,13 @@ from ..sim.rollout import (
     simulate,
 )
 
-__all__ = ["OpenLoop", "OptimalResult", "optimal_input", "flat_input", "input_box", "METHODS"]
+__all__ = ["OpenLoop", "OptimalResult", "optimal_input", "flat_input", "input_box", "METHODS", "LINEARIZE_ELEMENTS"]
 
 METHODS = ("gauss_newton",)
+# Instants × batch elements linearised in one batched control step: bounds the graph the linearisation holds
+# (about STEP_WORDS · BACKWARD_FACTOR numbers per element, joint and substep: ~0.5 GB for two joints at RK4 1 ms),
+# so a robustness grid's 27 arms × 10 s cost the memory of one arm's 10 s.
+LINEARIZE_ELEMENTS = 10_001
 RHO_START = 1e2  # initial damping, relative to the mean squared one-step response of a position to the input
 RHO_MIN, RHO_MAX = 1e-8, 1e10  # damping range; beyond RHO_MAX no step is found and the refinement stops
 
@@ -368,9 +372,14 @@ class _Optimiser:
     def linearize(self, q, qd, z):
         """A = ∂x⁺/∂x (T-1, B, 2n, 2n) and B = ∂x⁺/∂z (T-1, B, 2n, n) of one control interval at each instant.
 
-        One batched :func:`~fnn_torch.sim.rollout.control_step` over all instants (each interval depends only
-        on its own state and input), then 2n backward passes, one per row.
+        Batched :func:`~fnn_torch.sim.rollout.control_step` calls over blocks of instants of at most
+        :data:`LINEARIZE_ELEMENTS` instants × batch elements (each interval depends only on its own state and
+        input, so a block is exact; one block for a single arm's 10 s), then 2n backward passes, one per row.
         """
+        per = max(1, LINEARIZE_ELEMENTS // max(1, math.prod(q.shape[1:-1])))  # instants per block
+        if q.shape[0] > per:
+            blocks = [self.linearize(*(x[i:i + per] for x in (q, qd, z))) for i in range(0, q.shape[0], per)]
+            return torch.cat([b[0] for b in blocks]), torch.cat([b[1] for b in blocks])
         n = q.shape[-1]
         q, qd, z = (x.detach().clone().requires_grad_(True) for x in (q, qd, z))
         ctrl = _Shooting(self.box, self.timing.control_dt, n, z=z[None])

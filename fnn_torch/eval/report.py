@@ -16,8 +16,9 @@ import math
 import os
 from pathlib import Path
 
+from ..control.registry import role
 from ..schema import kill_point
-from .evaluation import format_table, verdict
+from .evaluation import FEASIBLE_FRACTION, OPTIMAL, format_table, verdict
 from .metrics import METRIC_UNITS
 
 __all__ = ["REPORT_METRICS", "report_metrics", "run_report", "run_rows", "aggregate_report", "aggregate_rows",
@@ -49,7 +50,46 @@ def run_report(run_path, status: str | None, scenarios: list, results: list[dict
     for scenario, result in zip(scenarios, results):
         table = format_table(result, report_metrics(scenario, result))
         lines += [f"## {scenario.name}", "", table.split("\n", 1)[1], "", verdict(result), ""]
+        lines += grid_report([result])
     return lines + _skipped(skipped)
+
+
+def g0_rmse(grids: list[dict]) -> dict:
+    return grids[0]["rmse"]
+
+
+def grid_report(results: list[dict], main: str | None = None) -> list[str]:
+    """Per cell of a robustness grid (over the runs ``results`` of it): whether the optimal row tracks it, its
+    RMSE, the main controller's RMSE (mean over runs), their ratio and in how many runs the controller lost the
+    cell. [] for a result without a grid or without the optimal row per cell."""
+    grids = [r.get("grid") for r in results]
+    if not grids[0] or "feasible" not in grids[0]:
+        return []
+    if main is None:
+        main = role("proposed") if role("proposed") in g0_rmse(grids) else next(n for n in g0_rmse(grids)
+                                                                                 if n != OPTIMAL)
+    g0, k = grids[0], len(grids)
+    axes = list(g0["points"][0])
+    lines = [f"Per cell: the optimal row (the best input on that arm) tracks it when its RMSE is within "
+             f"{100 * FEASIBLE_FRACTION:g} % of not moving on every joint; RMSE mean over joints"
+             + (f", {main}'s the mean over {k} runs" if k > 1 else "") + ".", "",
+             "| " + " | ".join(axes) + f" | optimal tracks | optimal RMSE [rad] | {main} RMSE [rad] | "
+             f"{main} / optimal | {main} lost |",
+             "|" + "---:|" * len(axes) + "---|---:|---:|---:|---|"]
+    for c, point in enumerate(g0["points"]):
+        opt = g0["rmse"][OPTIMAL][c]
+        values = [g["rmse"][main][c] for g in grids if main in g["rmse"]]
+        mean = sum(values) / len(values) if values else math.nan
+        lost = sum(bool(g["lost"][main][c]) for g in grids if main in g["lost"])
+        ratio = mean / opt if opt > 0 else math.inf
+        lines.append("| " + " | ".join(f"{point[a]:g}" for a in axes)
+                     + f" | {'yes' if g0['feasible'][c] else 'no'} | {_num(opt)} | {_num(mean)} | {_num(ratio)} | "
+                     + (f"{lost}/{len(values)}" if k > 1 else ("yes" if lost else "no")) + " |")
+    lost_feasible = [c for c in range(len(g0["points"])) if g0["feasible"][c]
+                     and any(g["lost"].get(main, [False] * (c + 1))[c] for g in grids)]
+    lines += ["", f"{sum(g0['feasible'])} of {len(g0['points'])} cells are tracked by the optimal row; {main} loses "
+              f"{len(lost_feasible)} of them" + (" in some run" if k > 1 else "") + ".", ""]
+    return lines
 
 
 def run_rows(scenarios: list, results: list[dict], robot: str, dof: int) -> list[list]:
@@ -130,6 +170,8 @@ def aggregate_report(agg: dict, per_run: list[dict], scenarios: list, skipped: l
             lines += ["", f"{main} RMSE × optimal: "
                       + ", ".join(f"j{j} {_mean_interval(r)}" for j, r in enumerate(sc["optimal"]["rmse"]))]
         lines.append("")
+        same = [r for run in per_run for r in run["scenarios"] if r["scenario"] == sc["scenario"]]
+        lines += grid_report(same, main)
     return lines + _skipped(skipped)
 
 

@@ -27,6 +27,7 @@ from ..control.registry import (
     controller_spec,
 )
 from ..eval.evaluation import convergence_step
+from ..eval.optimal import LINEARIZE_ELEMENTS
 from ..eval.task import HOMES
 from ..learn.logs import LogSettings
 from ..learn.training import LOSSES, LR_SCHEDULES
@@ -512,13 +513,14 @@ def check_scenario_size(scenario, grid: dict | None, exp, timing, cfg: dict, con
     keys += " or the grid's points (scenario.grid)" if grid else ""
     check = cfg["check_convergence"]
     check = exp.config["timing"]["eval"]["check"] and not grid if check is None else check and not grid
-    optimal = cfg["optimal"] if not grid else None
+    optimal = cfg["optimal"]  # a grid's: one optimisation over every grid point (a batch element each)
     references = 1 + (n if scenario.coupling and n > 1 and not grid else 0)  # the coupling index: joint j alone
     held = controllers * (references + check)  # trajectories held at once, each with its copy of the reference
     inputs = 3 + (plant.sensor_noise > 0) + (plant.velocity_noise > 0)  # q, q̇, q̈ and the noise
-    # the optimal row: its linearisation's graph of every control instant at once, A, B and K (8 n numbers per
-    # joint) and three trial trajectories (7 each)
-    row = 0 if optimal is None else STEP_WORDS * BACKWARD_FACTOR * sub + 8 * n + 3 * 7
+    # the optimal row: its linearisation's graph of up to LINEARIZE_ELEMENTS control instants x batch elements at
+    # once (spread over every step here), A, B and K (8 n numbers per joint) and three trial trajectories (7 each)
+    graph = STEP_WORDS * BACKWARD_FACTOR * sub * min(1.0, LINEARIZE_ELEMENTS / (T * batch))
+    row = 0 if optimal is None else graph + 8 * n + 3 * 7
     where = f"scenario {scenario.name} ({scenario.horizon:g} s" + (f", {batch} grid points)" if grid else ")")
     sizes = _Sizes(f"evaluating {where}", memory_limit(exp.device, available))
     sizes.hold(f"evaluating {where}", rollout_bytes(T, batch, n, substeps=sub, word=word, inputs=inputs * (1 + held),

@@ -23,7 +23,7 @@ from ..control.bank import ControllerBank
 from ..control.registry import role
 from ..eval import figures
 from ..eval.cache import OptimalCache, optimal_key
-from ..eval.evaluation import GRID_AXES, convergence_step, evaluate_scenario, robustness_grid
+from ..eval.evaluation import GRID_AXES, cell_arm, convergence_step, evaluate_scenario, grid_arms, robustness_grid
 from ..eval.task import scenario_applies, scenario_plant, scenario_reference
 from ..schema import ConfigError
 from ..sim.plant import randomize_plant
@@ -191,6 +191,7 @@ class Part:
     optimal: str | None  # "cached", "to compute" or None (no optimal row)
     seconds: float  # estimated for the rollouts, from the probe
     check_seconds: float  # estimated for the convergence rollouts (the optimal row is not estimated)
+    optimal_rows: tuple[int, int] = (0, 0)  # optimal rows (one per grid cell, else one): to compute, cached
 
     @property
     def total(self) -> float:
@@ -215,20 +216,26 @@ def plan(run: Run, cache: OptimalCache | None = None, probe: bool = True) -> lis
         refs = 1 + (r.dof if scenario.coupling and r.dof > 1 and not grid else 0)
         batch = len(run.controllers) * refs * arms
         check = 0 if grid or not run.convergence else T
-        optimal = None
-        if run.optimal is not None and not grid:
-            key = _optimal_key(run, scenario, ref)
-            optimal = "cached" if cache is not None and key in cache else "to compute"
+        optimal, rows = None, (0, 0)
+        if run.optimal is not None:
+            keys = _optimal_keys(run, scenario, ref, grid)
+            cached = sum(cache is not None and key in cache for key in keys)
+            optimal, rows = "cached" if cached == len(keys) else "to compute", (len(keys) - cached, cached)
         per_step = _probe(run, scenario, grid, ref, refs, arms) if probe else 0.0
         check_dt = convergence_step(timing.dt, timing.control_dt)  # the check integrates at check_dt
         parts.append(Part(scenario.name, T, batch, check, optimal, per_step * T,
-                          per_step * check * timing.dt / check_dt))
+                          per_step * check * timing.dt / check_dt, rows))
     return parts
 
 
-def _optimal_key(run: Run, scenario, ref) -> str:
+def _optimal_keys(run: Run, scenario, ref, grid=None) -> list[str]:
+    """The optimal row's cache key, or a grid's one per cell (robustness_grid optimises each cell's arm alone)."""
     initial = {k: run.rollout[k] for k in ("q0", "qd0", "seed") if k in run.rollout}
-    return optimal_key(scenario_plant(scenario, run.exp.plant), ref, run.rollout["timing"], dict(run.optimal), initial)
+    timing, options = run.rollout["timing"], dict(run.optimal)
+    if grid:
+        points, _, _ = grid_arms(scenario, run.exp.plant, grid, timing.control_dt)
+        return [optimal_key(cell_arm(run.exp.plant, p), ref, timing, options, initial) for p in points]
+    return [optimal_key(scenario_plant(scenario, run.exp.plant), ref, timing, options, initial)]
 
 
 def _probe(run: Run, scenario, grid, ref, refs: int, arms: int) -> float:
@@ -258,11 +265,13 @@ def describe_plan(runs: list[Run], plans: list[list[Part]]) -> list[str]:
         for p in parts:
             check = f" + {p.check_steps} at the check step" if p.check_steps else ""
             opt = f"; optimal row {p.optimal}" if p.optimal else ""
+            if p.optimal and sum(p.optimal_rows) > 1:
+                opt = f"; optimal rows of {sum(p.optimal_rows)} grid cells ({p.optimal_rows[1]} cached)"
             lines.append(f"  {p.scenario}: one rollout of batch {p.batch}, {p.steps} control steps{check}{opt}; "
                          f"about {p.total:.0f} s")
             total += p.total
-    todo = sum(p.optimal == "to compute" for parts in plans[:1] for p in parts)
-    cached = sum(p.optimal == "cached" for parts in plans for p in parts)
+    todo = sum(p.optimal_rows[0] for parts in plans[:1] for p in parts)  # the first run fills the cache
+    cached = sum(p.optimal_rows[1] for parts in plans for p in parts)
     opt = (f"; plus {todo} optimal row(s) to compute (up to {runs[0].optimal['max_iterations']} Gauss-Newton "
            f"iterations each), {cached} cached" if runs[0].optimal is not None and (todo or cached) else "")
     lines.append(f"estimate: about {_duration(total)} for {sum(len(p) for p in plans)} scenario evaluation(s){opt} "
@@ -296,8 +305,9 @@ class Progress:
             self.bar.update(p.seconds)
         elif what == "check":
             self.bar.update(p.check_seconds)
-        elif what.startswith("optimal"):
-            self.bar.set_postfix_str(f"optimal row, iteration {what.split()[-1]}")
+        elif what.startswith("optimal"):  # "optimal <k>", or a grid's "optimal cell <i>/<P> <k>"
+            cell = f" of cell {what.split()[2]}" if what.startswith("optimal cell") else ""
+            self.bar.set_postfix_str(f"optimal row{cell}, iteration {what.split()[-1]}")
 
     def close(self) -> None:
         self.bar.close()
@@ -319,7 +329,8 @@ def evaluate_run(run: Run, fig_dir: Path | None = None, writer=None, optimal_cac
         if progress is not None:
             progress.start(run_index, parts[i])
         if grid:
-            result = _robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir, progress)
+            result = _robustness(scenario, grid, run.exp.plant, run.controllers, run.rollout, fig_dir, progress,
+                                 optimal=run.optimal, optimal_cache=optimal_cache)
         else:
             result = evaluate_scenario(scenario, run.exp.plant, run.controllers, optimal=run.optimal,
                                        optimal_cache=optimal_cache, convergence=run.convergence, progress=progress,
@@ -410,9 +421,12 @@ def _scenario_figures(scenario, result, plant, controllers, rollout, fig_dir, wr
                                      path=fig_dir / f"{scenario.name}_fn_output.png"))
 
 
-def _robustness(scenario, grid, plant, controllers, rollout, fig_dir, progress=None) -> dict:
-    """The grid payload × friction × inertia, every point one batch element of one rollout."""
-    result = robustness_grid(scenario, plant, controllers, grid, progress=progress, **rollout)
+def _robustness(scenario, grid, plant, controllers, rollout, fig_dir, progress=None, optimal=None,
+                optimal_cache=None) -> dict:
+    """The grid payload × friction × inertia, every point one batch element of one rollout (and of the optimal
+    row's optimisation)."""
+    result = robustness_grid(scenario, plant, controllers, grid, progress=progress, optimal=optimal,
+                             optimal_cache=optimal_cache, **rollout)
     axes = {k: [float(x) for x in grid[k]] for k in GRID_AXES}
     if fig_dir is not None and result["grid"]["rmse"]:  # some controller finished the grid
         figures.plot_robustness(result["grid"], axes, path=fig_dir / "robustness.png")

@@ -15,4 +15,4 @@ task:
     sine_amplitude: [0.1745329, 0.5235988]  # rad, 10 to 30 deg
     sine_frequency: [0.5, 1.0]              # Hz
 trainer:
-  truncate_every: 100   # 0.2 s windows: 25-step ones starve the derivative gains here (no blow-up on this arm)
+  truncate_every: null  # full BPTT over the 1 s rollouts, as the default: bounded here (|g| 0.05-0.45 at the initial weights, RK4 2 ms)

@@ -157,6 +157,24 @@ def test_new_empty_and_unknown_dirs(tmp_path):
         claim_dir(tmp_path / "edited", "train")
 
 
+@pytest.mark.parametrize("owner", SCRIPTS)
+def test_a_forged_marker_that_contradicts_the_layout_is_refused(tmp_path, owner):
+    """A train run (checkpoints/) with a marker naming evaluate, and the like for every script: a forged or copied
+    marker never lets another script write there (evaluate.py overwrite=true would clear the run)."""
+    for script in SCRIPTS:
+        if script == owner:
+            continue
+        path = made_by(tmp_path / f"{owner}-as-{script}", owner, marker=False)
+        (path / MARKER).write_text(json.dumps({"script": script}))
+        before = snapshot(path)
+        with pytest.raises(RunDirError) as err:
+            claim_dir(path, script)
+        message = str(err.value)
+        assert "\n" not in message and f"has a {MARKER} naming {script}.py, but it holds" in message, message
+        assert f"which {owner}.py writes (the marker was edited or copied)" in message, message
+        assert snapshot(path) == before
+
+
 def test_the_marker_is_written_once_and_atomically(tmp_path):
     assert mark_dir(tmp_path, "train") and not mark_dir(tmp_path, "evaluate")  # the second claim loses
     data = json.loads((tmp_path / MARKER).read_text())

@@ -29,6 +29,7 @@ from test_export import ROOT, fake_run, fnn, perturbed, pid, robot, save_last, s
 
 from fnn_torch.control.ffnn import FFNN
 from fnn_torch.control.fuzzy import FNGS
+from fnn_torch.control.fuzzy_pid import FuzzyGainPID
 from fnn_torch.run import export as ex
 from fnn_torch.run.export import ExportError, controller_parameters, export_controller, export_run, load_exported
 
@@ -133,6 +134,19 @@ TAMPERED = {
     "old_format_version": (lambda o: edit_manifest(o, format_version=1), r"manifest\.json: format_version is 1, "
                            r"expected 2"),
     "params_missing": (lambda o: (o / "params.npz").unlink(), r"params\.npz is missing"),
+    # re-hashed edits of what the manifest says or of values the math needs (the probe's silent-wrong cases)
+    "negative_gain": (lambda o: edit_params(o, pid_gains=with_value((2, 0), -0.1)), r"params\.npz: pid_gains\[2, 0\] "
+                      r"is -0\.1, expected a gain >= 0"),
+    "negative_mass": (lambda o: edit_params(o, mass=with_value(0, -1.0)), r"params\.npz: mass\[0\] is -1\.0, "
+                      r"expected a mass >= 0"),
+    "kind_swapped": (lambda o: edit_manifest(o, kind="fnn"), r"manifest\.json: kind is 'fnn', expected 'pid', the "
+                     r"controller params\.npz holds"),
+    "controller_swapped": (lambda o: edit_manifest(o, controller="fgs_pid"), r"manifest\.json: controller is "
+                           r"'fgs_pid', expected 'pid' \(its kind\)"),
+    "mode_edited": (lambda o: edit_manifest(o, mode="torque"), r"manifest\.json: u_units is \['rad \(position "
+                    r"command\)', 'rad \(position command\)'\], expected \['N m', 'N m'\] for mode 'torque'"),
+    "joint_names_repeated": (lambda o: edit_manifest(o, joint_names=["joint1", "joint1"]), r"manifest\.json: "
+                             r"joint_names is \['joint1', 'joint1'\], expected distinct non-empty names"),
 }
 
 
@@ -193,6 +207,51 @@ def test_the_integral_advances_by_the_checked_dt(fresh):
     ctrl.step(q, np.zeros(2), q_ref, np.zeros(2), np.zeros(2))
     ctrl.step(q, np.zeros(2), q_ref, np.zeros(2), np.zeros(2))
     assert np.allclose(ctrl.integral, 2 * (q_ref - q) * 0.002, rtol=0, atol=1e-15)
+
+
+# the same for the FN-GS's and the fuzzy PID's values (an export of each, edited and re-hashed)
+TAMPERED_PARTS = {
+    "fngs_negative_width": ("fnn", lambda o: edit_params(o, widths=with_value((1, 0, 2), -0.3)),
+                            r"params\.npz: widths\[1, 0, 2\] is -0\.3, expected a width > 0"),
+    "fngs_zero_scale": ("fnn", lambda o: edit_params(o, scales=with_value((0, 1), 0.0)),
+                        r"params\.npz: scales\[0, 1\] is 0\.0, expected a scale > 0"),
+    "fngs_kv_above_cap": ("fnn", lambda o: edit_params(o, rule_gains=with_value((0, 2, 4), 1e3)),
+                          r"params\.npz: rule_gains\[0, 2, 4\] is 1000\.0, expected k_v <= kv_max = "),
+    "ffnn_hidden_edited": ("fnn", lambda o: edit_manifest(o, ffnn={**json.loads((o / "manifest.json").read_text())
+                                                                   ["ffnn"], "hidden": 3}),
+                           r"manifest\.json: ffnn\.hidden is 3, expected 4, the hidden units params\.npz holds"),
+    "fgs_kd_min_zero": ("fgs_pid", lambda o: edit_params(o, fgs_ranges=with_value((2, 1), 0.0)),
+                        r"params\.npz: fgs_ranges\[2, 1\] is 0\.0, expected K_p,min >= 0, K_p,max >= K_p,min, "
+                        r"K_d,min > 0"),
+    "fgs_table_edited": ("fgs_pid", lambda o: edit_params(o, fgs_tables=with_value((2, 3, 3), 9.0)),
+                         r"params\.npz: fgs_tables\[2, 3, 3\] is 9\.0, expected 0 or 1 in the K_p and K_d rule "
+                         r"tables, 2\.\.5 in the alpha table"),
+}
+
+
+@pytest.fixture(scope="module")
+def part_exports(tmp_path_factory):
+    root = tmp_path_factory.mktemp("parts")
+    fgs = FuzzyGainPID((2.0, 3.0), (0.1, 0.2), dof=2, dt=0.002, feedforward="position", integral="incremental")
+    out = {"fnn": export_controller(fnn("two_link", "servo", fngs=dict(integral="incremental", kv_max=0.17)),
+                                    robot("two_link"), "servo", root / "fnn"),
+           "fgs_pid": export_controller(fgs, robot("two_link"), "servo", root / "fgs_pid")}
+    return {name: snapshot(path) for name, path in out.items()}
+
+
+@pytest.mark.parametrize("case", list(TAMPERED_PARTS))
+def test_tampered_values_of_each_part_are_refused_at_load(case, part_exports, tmp_path):
+    which, edit, expected = TAMPERED_PARTS[case]
+    out = tmp_path / which
+    out.mkdir()
+    for name, data in part_exports[which].items():
+        (out / name).write_bytes(data)
+    load_exported(out)  # as exported: loads
+    edit(out)
+    with pytest.raises(ExportError) as info:
+        load_exported(out)
+    message = one_line(str(info.value))
+    assert re.search(expected, message) and message.startswith(str(out)), message
 
 
 @pytest.fixture(scope="module")

@@ -92,6 +92,8 @@ COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u
 # flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on;
 # flags[8]: the FN-GS's or the fuzzy PID's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
 INTEGER_ARRAYS = ("flags", "parents", "prismatic", "coordinate")  # int64 in params.npz; the others float64
+# manifest "kind" of each (FF-NN present, feedback) the exporter writes (the registry's names, checked at load)
+EXPORT_KINDS = {"1:fngs": "fnn", "1:pid": "ffnn_pid", "1:none": "ffnn", "0:pid": "pid", "0:fgs_pid": "fgs_pid"}
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
                  "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
                  "R0", "R1", "R2", "P0", "P1", "axis", "mass", "h", "Io", "armature", "gravity", "coordinate",
@@ -598,7 +600,56 @@ def _checked_export(directory):
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
             _refuse(params_path, f"{name}[{i}]", int(arrays[name][i]), allowed)
+    _check_values(manifest_path, params_path, m, arrays, flags, n)
     return m, arrays
+
+
+def _check_values(manifest_path, params_path, m, arrays, flags, n):
+    """What the manifest says against what params.npz holds, and the values the controller's math needs (a width,
+    a scale or a range the exporter can never write): each refused in one line."""
+    feedback, has_ffnn = m.get("feedback"), int(flags[0] != 0)
+    kind = EXPORT_KINDS.get(f"{has_ffnn}:{feedback}")
+    if kind is not None and m.get("kind") != kind:
+        _refuse(manifest_path, "kind", repr(m.get("kind")), f"{kind!r}, the controller params.npz holds")
+    if m.get("controller") in EXPORT_KINDS.values() and m.get("controller") != m.get("kind"):
+        _refuse(manifest_path, "controller", repr(m.get("controller")), f"{m.get('kind')!r} (its kind)")
+    if has_ffnn and (m.get("ffnn") or {}).get("hidden") != arrays["w2"].shape[1]:
+        _refuse(manifest_path, "ffnn.hidden", repr((m.get("ffnn") or {}).get("hidden")),
+                f"{arrays['w2'].shape[1]}, the hidden units params.npz holds")
+    mode, prismatic = m.get("mode"), [t == "prismatic" for t in m.get("joint_types") or ()]
+    if mode not in ("servo", "torque"):
+        _refuse(manifest_path, "mode", repr(mode), "'servo' or 'torque'")
+    units = [("N" if p else "N m") if mode == "torque" else ("m (position command)" if p else "rad (position command)")
+             for p in prismatic]
+    if m.get("u_units") != units:
+        _refuse(manifest_path, "u_units", m.get("u_units"), f"{units} for mode {mode!r}")
+    names = m.get("joint_names")
+    if not all(isinstance(x, str) and x for x in names) or len(set(names)) != len(names):
+        _refuse(manifest_path, "joint_names", names, "distinct non-empty names, one per joint")
+    checks = [("mass", arrays["mass"] >= 0, "a mass >= 0"), ("armature", arrays["armature"] >= 0, "an armature >= 0")]
+    if flags[3] == 1:  # the FN-GS: widths and scales divide, k = w² and the k_v cap
+        checks += [("widths", arrays["widths"] > 0, "a width > 0"), ("scales", arrays["scales"] > 0, "a scale > 0"),
+                   ("rule_gains", arrays["rule_gains"] >= 0, "a gain k = w² >= 0")]
+        kv_max = m.get("kv_max")
+        if kv_max is not None:
+            checks.append(("rule_gains", np.concatenate([np.ones_like(arrays["rule_gains"][:, :2]) > 0,
+                                                          arrays["rule_gains"][:, 2:] <= kv_max], 1),
+                           f"k_v <= kv_max = {kv_max}"))
+    elif flags[3] == 2:
+        checks.append(("pid_gains", arrays["pid_gains"] >= 0, "a gain >= 0"))
+    elif flags[3] == 3:  # the fuzzy PID: K_p,min >= 0, K_d,min > 0 (K_i divides by it), ranges ordered
+        r = arrays["fgs_ranges"]
+        order = np.stack([r[0] >= 0, r[1] >= r[0], r[2] > 0, r[3] >= r[2]])
+        checks += [("fgs_ranges", order, "K_p,min >= 0, K_p,max >= K_p,min, K_d,min > 0, K_d,max >= K_d,min"),
+                   ("fgs_scales", arrays["fgs_scales"] > 0, "a scale > 0"),
+                   ("fgs_tables", np.stack([(arrays["fgs_tables"][0] == 0) | (arrays["fgs_tables"][0] == 1),
+                                            (arrays["fgs_tables"][1] == 0) | (arrays["fgs_tables"][1] == 1),
+                                            (arrays["fgs_tables"][2] >= 2) & (arrays["fgs_tables"][2] <= 5)]),
+                    "0 or 1 in the K_p and K_d rule tables, 2..5 in the alpha table")]
+    for name, ok, allowed in checks:
+        if not ok.all():
+            k = tuple(int(i) for i in np.argwhere(~ok)[0])
+            _refuse(params_path, f"{name}[{', '.join(map(str, k))}]", arrays[name][k], allowed)
 
 
 ARGUMENTS = ("q", "qd", "q_ref", "qd_ref", "qdd_ref")
@@ -875,14 +926,14 @@ def _runtime_body() -> str:
     """The imports, constants and code of controller.py, the same for every export (inspect parses this
     module once per object: done once per process)."""
     constants = "\n".join(textwrap.fill(f"{name} = {globals()[name]!r}", 120, subsequent_indent="    ")
-                          for name in ("FORMAT_VERSION", "INTEGER_ARRAYS", "KERNEL_ARRAYS", "BODY_COLUMNS",
-                                       "SCRATCH_COLUMNS", "FF_KINDS", "FB_KINDS", "MEMBERSHIPS", "DEFUZZIFICATIONS",
-                                       "COUPLINGS", "ARGUMENTS", "KERNELS"))
+                          for name in ("FORMAT_VERSION", "INTEGER_ARRAYS", "EXPORT_KINDS", "KERNEL_ARRAYS",
+                                       "BODY_COLUMNS", "SCRATCH_COLUMNS", "FF_KINDS", "FB_KINDS", "MEMBERSHIPS",
+                                       "DEFUZZIFICATIONS", "COUPLINGS", "ARGUMENTS", "KERNELS"))
     parts = ["\nimport hashlib\nimport json\nimport math\nimport time\nfrom pathlib import Path\n\n"
              "import numpy as np\n\n" + constants + "\n_COMPILED = [False]"]
     for fn in (_rnea, _ffnn, _log_membership, _fngs, _fgs_pid, _integrate, _step, _compile_kernels, _as_controller,
                ExportIntegrityError, ExportRuntimeError, _sha256, _refuse, _code, _manifest_flags, _array_shapes,
-               _checked_export, Controller):
+               _checked_export, _check_values, Controller):
         parts.append(inspect.getsource(fn).rstrip())
     parts.append(textwrap.dedent('''\
         def load(directory=None) -> Controller:

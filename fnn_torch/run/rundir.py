@@ -290,6 +290,10 @@ def _owner(path: Path, key: str) -> tuple[str | None, str | None]:
         if not isinstance(script, str):
             raise RunDirError(f"{key} {path} has a {MARKER} that does not name its script (edited or not written by "
                               "fnn_torch); choose another directory")
+        shown = legacy_owner(path)  # what the dir holds must be that script's: a marker copied or edited is not
+        if shown is not None and shown[0] != script:
+            raise RunDirError(f"{key} {path} has a {MARKER} naming {script}.py, but {shown[1]}, which {shown[0]}.py "
+                              "writes (the marker was edited or copied); choose another directory")
         return script, f"its {MARKER}"
     held = sorted(p.name for p in path.iterdir() if p.name not in _NOT_OUTPUT and not _orphaned_temp(p))
     if not held:

@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from fnn_torch.eval.claims import format_claims, paper_claims  # noqa: E402
 
 SIMULATION = RESULTS / "simulation"  # <scenario>/metrics.json: evaluate.py runs=<the 5-seed sweep> scenario=<scenario>
+EXPERIMENT = RESULTS / "experiment"  # the same for the PUMA 560 experiment's sweep (experiment=paper_experiment)
 SIM_METRICS = (("case1_sine", "rmse"), ("case1_sine", "nyquist_energy"), ("case2_decoupling", "coupling_index"),
                ("case3_step", "overshoot"), ("case3_step", "settling_time"), ("case3_step", "steady_state_error"),
                ("case3_step", "nyquist_energy"), ("robustness", "rmse"))
@@ -73,8 +74,13 @@ def _simulation() -> list[dict]:
     return [_load(p) for p in paths]
 
 
+def _experiment() -> list[dict] | None:
+    """The experiment's evaluations (results/experiment/<scenario>/metrics.json), or None before any."""
+    return [_load(p) for p in sorted(EXPERIMENT.glob("*/metrics.json"))] or None
+
+
 def claims_table() -> str:
-    return format_claims(paper_claims(_simulation(), None))
+    return format_claims(paper_claims(_simulation(), _experiment()))
 
 
 def simulation_table() -> str:

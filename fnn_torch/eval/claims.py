@@ -32,7 +32,8 @@ from .statistics import Interval, mean_interval
 __all__ = ["Claim", "CLAIMS", "paper_claims", "format_claims", "runs_by_scenario", "judge"]
 
 # the controllers each claim compares, by the role the registry gives them
-MAIN, PID, ABLATION, MRGS, FFNN_ALONE = (role(r) for r in ("proposed", "tuned PID", "FF-NN + PID", "MRGS", "FF-NN"))
+MAIN, PID, ABLATION, MRGS, FFNN_ALONE, CTC = (role(r) for r in ("proposed", "tuned PID", "FF-NN + PID", "MRGS", "FF-NN",
+                                                                "CTC"))
 SATURATED = 0.5
 
 
@@ -174,6 +175,12 @@ CLAIMS = (
     Claim("Fig. 12 (experiment)", "a 1 kg payload is suppressed (RMSE rises ≤ 1.2×)", "experiment",
           ("experiment_sine", "experiment_payload"), "RMSE with / without the payload (proposed)", 1.2,
           _payload_ratio),
+    Claim("issue target (experiment)", "the FN-GS adds to the FF-NN on the arm (proposed at least as good as FF-NN + "
+          "tuned PID)", "experiment", ("experiment_sine",), "RMSE proposed / FF-NN + PID", 1.0,
+          _on("experiment_sine", _ratio(MAIN, ABLATION, "rmse"))),
+    Claim("issue target (experiment)", "the proposed controller tracks at least as well as computed torque on the "
+          "nominal model", "experiment", ("experiment_sine",), "RMSE proposed / CTC", 1.0,
+          _on("experiment_sine", _ratio(MAIN, CTC, "rmse"))),
     Claim("issue target (experiment)", "the proposed controller is within 1.2× of the best achievable", "experiment",
           ("experiment_sine",), "RMSE proposed / optimal row", 1.2,
           _on("experiment_sine", _ratio(MAIN, OPTIMAL, "rmse"))),

@@ -432,7 +432,6 @@ ERD_WARNS = {
     f"tiago_description/robots/{stem}.urdf": ("base_antenna_left_link", "base_antenna_right_link")
     for stem in ("tiago", "tiago_dual", "tiago_no_hand")
 }
-ERD_MASSLESS = {"bolt_description/robots/bolt.urdf": ("FL_FOOT", "FR_FOOT")}  # mass 0 with an inertia: warned
 ERD_DOCS = Path(__file__).parents[1] / "docs" / "guides" / "own-arm.md"
 ERD_BEGIN = "<!-- example-robot-data table: written by `python tests/test_urdf_as_shipped.py` -->"
 ERD_END = "<!-- end of the example-robot-data table -->"
@@ -465,8 +464,6 @@ def erd_docs_table() -> str:
     lines += [f"| `{k}` | {', '.join(f'`{n}`' for n in v)} | an inertia that is not PSD (eigenvalue -3.5e-8 "
               "kg m², -39 % of its largest) on links welded to the fixed base: ignored, they do not enter the "
               "dynamics |" for k, v in sorted(ERD_WARNS.items())]
-    lines += [f"| `{k}` | {', '.join(f'`{n}`' for n in v)} | mass 0 with a rotational inertia (about 8e-7 kg m²): "
-              "loaded as given |" for k, v in sorted(ERD_MASSLESS.items())]
     return "\n".join([*lines, "", ERD_END])
 
 
@@ -494,8 +491,6 @@ def test_erd_table_lists_every_file_and_its_outcome(erd):
             assert not isinstance(result, str), (rel, result)
             expected = [f"InertiaWarning: URDF {path}: link {link!r} has an inertia that is not positive "
                         "semi-definite" for link in ERD_WARNS.get(rel, ())]
-            expected += [f"InertiaWarning: URDF {path}: link {link!r} has mass 0 but a rotational inertia"
-                         for link in ERD_MASSLESS.get(rel, ())]
             assert len(seen) == len(expected) and all(w.startswith(e) for w, e in zip(seen, expected)), (rel, seen)
             if rel in ERD_WARNS:
                 assert all("ignored: the link is welded to the fixed base" in w for w in seen), seen
@@ -603,12 +598,16 @@ def test_inertia_zero_written_with_round_off_is_silent():
     assert INERTIA_ZERO == 1e-12 and INERTIA_ROUNDOFF == 1e-6
 
 
-def test_a_link_with_inertia_but_no_mass_loads_with_a_warning_naming_it(tmp_path):
-    """No mass distribution has a rotational inertia without mass: kept as given (a rotor's, as bolt's feet), warned."""
+def test_a_link_with_inertia_but_no_mass_loads_silently_as_published_models_write_it(tmp_path):
+    """Mass 0 with a rotational inertia (the bundled puma560's link 1, bolt's feet): the inertia acts, no warning."""
     path = tmp_path / "arm.urdf"
     path.write_text(_two_joint_urdf(_inertial(_inertia([0.02, 0.015, 0.01]), mass=0.0)))
-    with pytest.warns(InertiaWarning, match=r"link 'b' has mass 0 but a rotational inertia \(eigenvalues "):
-        load_robot(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", ActuatorFileWarning)  # no actuator YAML beside it: its own warning
+        robot = load_robot(path)
+    M = D.mass_matrix(robot, torch.zeros(2, dtype=torch.float64))
+    assert float(M[1, 1]) > float(robot.armature[1])  # the massless link's inertia is in M(q)
 
 
 def test_invalid_inertia_welded_to_the_base_is_ignored_with_a_warning(tmp_path):

@@ -780,10 +780,8 @@ def _link_inertial(link, where: str, on_base: bool = False) -> tuple[float, np.n
             f"{where}: link {link.name!r} has an inertia that is not positive (semi-)definite ({shown}; round-off "
             f"tolerance {-tol:.3g} = -{INERTIA_ROUNDOFF:g} x the largest); a link's rotational inertia must be "
             "symmetric positive definite, or zero for a massless link")
-    if m == 0 and scale > INERTIA_ZERO:  # no mass distribution has it; a rotor's inertia written on a link, or a typo
-        warnings.warn(f"{where}: link {link.name!r} has mass 0 but a rotational inertia ({shown}); loaded as given "
-                      "(a rotational inertia without mass, as a rotor's); give its mass if the 0 is a typo",
-                      InertiaWarning, stacklevel=3)
+    # Mass 0 with a rotational inertia is kept silently: published models write it where the mass cannot act (the
+    # puma560's link 1 turns about its own vertical axis: Armstrong et al. give only I_yy; bolt's feet).
     return m, c, R @ I @ R.T
 
 

@@ -36,7 +36,7 @@ from fnn_torch.eval.evaluation import evaluate_scenario, scenario_reference
 from fnn_torch.model.robot import load_robot
 from fnn_torch.run.config import MOVED_KEYS, ConfigError, upgrade_config, validate
 from fnn_torch.run.experiment import build_experiment, build_scenario, eval_timing
-from fnn_torch.run.rundir import RunDir, read_run_dir, run_experiment
+from fnn_torch.run.rundir import RunDir, RunDirError, read_run_dir, run_experiment
 from fnn_torch.sim.plant import Plant
 from fnn_torch.sim.reference import Reference, sine, time_grid
 from fnn_torch.sim.rollout import simulate
@@ -46,6 +46,8 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).parent / "data"
 F64 = torch.float64
 
+
+OLD_FUZZY_PID = ("baselines.fgs_pid.integral=positional", "baselines.fgs_pid.integral_limit=1.0")  # as 0.1 had it
 
 def compose_train(*overrides) -> dict:
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
@@ -175,7 +177,10 @@ def test_a_config_of_0_1_reads_as_today():
     old = old_config()
     assert {f"trainer.{k}" for k in old["trainer"]} >= set(MOVED_KEYS)
     assert upgrade_config(old)["timing"] == compose_train()["timing"]
-    assert validate(old) == validate(compose_train())  # every key, the defaults of both releases being equal
+    # every key, the defaults of both releases being equal but the fuzzy PID's, whose integral form and clamp
+    # changed since (an old run is read with the paper's positional form it had)
+    assert validate(old) == validate(compose_train(*OLD_FUZZY_PID))
+    assert validate(old)["baselines"]["fgs_pid"]["integral"] == "positional"
     assert upgrade_config(validate(old)) == validate(old)  # today's config passes unchanged
     older = {**old, "trainer": {k: v for k, v in old["trainer"].items() if k != "eval_check"}}
     assert validate(older)["timing"]["eval"]["check"] is False  # saved before the check existed: it had none
@@ -201,7 +206,11 @@ def test_a_run_dir_of_0_1_evaluates_and_resumes(tmp_path):
     with RunDir(run, old_config(), fingerprint) as old_run:  # last.pt written by 0.1: its config as it was
         old_run.lock()
         old_run.save_progress({"stage": "eval", "epoch": 0})
-    with RunDir(run, validate(compose_train()), fingerprint) as resumed:  # resume=true with today's config
+    with RunDir(run, validate(compose_train()), fingerprint) as resumed:  # today's fuzzy PID is not the run's
+        with pytest.raises(RunDirError, match=r"baselines\.fgs_pid\.integral: 'positional' -> 'incremental'; "
+                                              r"baselines\.fgs_pid\.integral_limit: 1\.0 -> 0\.03 \(no key may"):
+            resumed.open(resume=True, overwrite=False)
+    with RunDir(run, validate(compose_train(*OLD_FUZZY_PID)), fingerprint) as resumed:  # resume=true, its own
         assert resumed.open(resume=True, overwrite=False) == {"stage": "eval", "epoch": 0}
 
 
@@ -222,8 +231,9 @@ def test_no_two_millisecond_literal_in_the_library():
 # -- bit for bit ----------------------------------------------------------------------------------------
 def test_rollouts_and_the_table_equal_those_of_0_1():
     """Every controller of the default comparison (the FF-NN at its seed-0 initial weights), 0.1 s of case 1 with
-    the training and with the evaluation timing, and the evaluation table with its convergence check."""
-    config = validate(compose_train())
+    the training and with the evaluation timing, and the evaluation table with its convergence check (the fuzzy
+    PID in the positional form 0.1 had)."""
+    config = validate(compose_train(*OLD_FUZZY_PID))
     exp = build_experiment(config)
     ffnn = build_ffnn(config["controller"]["ffnn"], exp.dof, seed=0)
     main, _ = exp.build_controller("fnn", config["controller"], ffnn)

@@ -295,15 +295,22 @@ def upgrade_config(cfg: dict) -> dict:
 
 # Keys added since 0.1, with the value that does what a config without them did: a saved config that lacks one
 # is read with it (so such a run resumes, and is one experiment with a run made today).
-ADDED_KEYS = {"logs.resample": False, "logs.mode": None}
+ADDED_KEYS = {"logs.resample": False, "logs.mode": None, "restart_at": None,
+              "baselines.fgs_pid.integral": "positional"}  # a run saved before the incremental form had the paper's
 
 
 def _with_added_keys(cfg: dict) -> dict:
+    def added(node: dict, path: list[str], value):
+        head, rest = path[0], path[1:]
+        if not rest:
+            return node if head in node else {**node, head: value}
+        if not isinstance(node.get(head), dict):
+            return node  # the section itself is absent: nothing to fill in
+        return {**node, head: added(node[head], rest, value)}
+
     out = cfg
     for key, value in ADDED_KEYS.items():
-        section, name = key.split(".")
-        if isinstance(out.get(section), dict) and name not in out[section]:
-            out = {**out, section: {**out[section], name: value}}
+        out = added(out, key.split("."), value)
     return out
 
 

@@ -92,8 +92,9 @@ COUPLINGS = {"none": 0, "mass_matrix": 1, "rnea": 2}  # flags[5]: u_fb, M̂(q) u
 # flags[6]: add q_d (the PID's position feed-forward, servo mode); flags[7]: output limit on;
 # flags[8]: the FN-GS's or the fuzzy PID's integral is incremental (z = ∫ K_i e_p dt) rather than positional (K_i ∫e_p)
 INTEGER_ARRAYS = ("flags", "parents", "prismatic", "coordinate")  # int64 in params.npz; the others float64
-# manifest "kind" of each (FF-NN present, feedback) the exporter writes (the registry's names, checked at load)
-EXPORT_KINDS = {"1:fngs": "fnn", "1:pid": "ffnn_pid", "1:none": "ffnn", "0:pid": "pid", "0:fgs_pid": "fgs_pid"}
+# manifest "kind" of each "<FF-NN present>:<feedback>" the exporter writes (the registry's names, checked at load)
+EXPORT_KINDS = {f"{int(ff)}:{part}": kind for ff in (True, False) for part in (*PARTS, "none")
+                if (kind := composed_of(ff, None if part == "none" else part))}
 KERNEL_ARRAYS = ("flags", "scalars", "w1", "w2", "b1", "b2", "input_scale", "output_scale", "centers", "widths",
                  "scales", "rule_gains", "pid_gains", "fgs_ranges", "fgs_scales", "fgs_tables", "parents", "prismatic",
                  "R0", "R1", "R2", "P0", "P1", "axis", "mass", "h", "Io", "armature", "gravity", "coordinate",

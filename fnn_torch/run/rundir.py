@@ -135,8 +135,9 @@ class RunDir:
             allowed = (*resumable, *(f"baselines.{name}" for name in redone))
             diff = config_diff(upgrade_config(data["config"]), self.config, ignore=allowed)  # a 0.1 run too
             if diff:
+                may = f"only {', '.join(allowed)} may change" if allowed else "no key may change"
                 raise RunDirError(f"resume=true with a config that differs from the run's in {len(diff)} key(s): "
-                                  + "; ".join(diff) + " (only " + ", ".join(allowed) + " may change)")
+                                  + "; ".join(diff) + f" ({may})")
             state = data["train_state"]
             if not isinstance(state, dict) or state.get("stage") not in STAGES:
                 stage = state.get("stage") if isinstance(state, dict) else state

@@ -219,6 +219,7 @@ def test_exported_step_drives_a_closed_loop(exports):
     assert float((ours.u - theirs.u).abs().max()) <= 1e-9 * float(theirs.u.abs().max())
 
 
+SLOW_VARIANTS = {"fgs_pid_incremental_torque_limit"}  # the default suite keeps fgs_pid_incremental (servo)
 VARIANTS = {  # every option that changes the math, as (robot, mode, controller)
     "tanh_all_joints": lambda: ("two_link", "servo", fnn("two_link", "servo", ffnn=dict(activation="tanh",
                                                                                        all_joints=True))),
@@ -247,7 +248,7 @@ VARIANTS = {  # every option that changes the math, as (robot, mode, controller)
 }
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=SLOW) if v in SLOW_VARIANTS else v for v in VARIANTS])
 def test_every_option_exports_exactly(variant, tmp_path):
     """2 s closed loops, NumPy format (the numba step is the same code, compiled)."""
     robot_name, mode, controller = VARIANTS[variant]()

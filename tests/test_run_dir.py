@@ -174,6 +174,7 @@ def test_resuming_a_finished_run_does_nothing(reference_run):
         "resuming a finished run wrote TensorBoard events (a second hparams entry)"
 
 
+@pytest.mark.slow  # two smoke trainings (~45 s on 2 busy cores); the refusals below stay in the default suite
 def test_restart_at_trains_one_baseline_again_as_a_fresh_run_would(reference_run, tmp_path):
     """resume=true restart_at=fgs_pid with a changed baselines.fgs_pid: the FF-NN, FN-GS and PID checkpoints are
     kept byte for byte, the fuzzy PID is trained again to bitwise what a fresh run with that config trains, the

@@ -160,21 +160,32 @@ class PID(Controller):
         return _pid_law(self, self.kp, self.ki, self.kd, state, ref, meas, self.feedforward)
 
 
-def _pid_law(ctrl, kp, ki, kd, state, ref, meas, feedforward: str):
-    """u = u_ff + K_p e + K_i ∫e + K_d ė with anti-windup, shared by PID and TunablePID."""
+def _pid_law(ctrl, kp, ki, kd, state, ref, meas, feedforward: str, incremental: bool = False, z_bound=None):
+    """u = u_ff + K_p e + K_i ∫e + K_d ė with anti-windup, shared by PID, TunablePID and the fuzzy PID.
+
+    ``incremental``: the state is z = ∫ K_i e dt instead of ∫e (u = u_ff + K_p e + z + K_d ė, bumpless under
+    scheduled gains), clamped at ±``z_bound`` where given, instead of ∫e at ``ctrl.integral_limit``."""
     (q_d, qd_d, _), (q, qd) = ref, meas
     e, ed = q_d - q, qd_d - qd
     kp, ki, kd = (g.to(dtype=q.dtype, device=q.device) for g in (kp, ki, kd))
     integral = state["integral"]
-    u = torch.addcmul(torch.addcmul(kp * e, ki, integral), kd, ed)
+    if incremental:
+        u = torch.addcmul(kp * e + integral, kd, ed)
+    else:
+        u = torch.addcmul(torch.addcmul(kp * e, ki, integral), kd, ed)
     if feedforward == "position":
         u = u + q_d
     high = low = None
     if ctrl.output_limit is not None:
         high, low = u >= ctrl.output_limit, u <= -ctrl.output_limit
         u = torch.clamp(u, -ctrl.output_limit, ctrl.output_limit)
-    state = {"integral": integrate_error(integral, e, ctrl.dt, ctrl.integral_limit, high, low)}
-    return u, state, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kd": kd.expand_as(e)}
+    if incremental:
+        integral = integrate_error(integral, ki * e, ctrl.dt, math.inf, high, low)
+        if z_bound is not None:
+            integral = torch.maximum(torch.minimum(integral, z_bound), -z_bound)
+    else:
+        integral = integrate_error(integral, e, ctrl.dt, ctrl.integral_limit, high, low)
+    return u, {"integral": integral}, {"Kp": kp.expand_as(e), "Ki": ki.expand_as(e), "Kd": kd.expand_as(e)}
 
 
 class TunablePID(nn.Module):

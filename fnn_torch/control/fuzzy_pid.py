@@ -71,7 +71,7 @@ from torch import nn
 
 from ..model import dynamics
 from ..model.robot import RobotModel
-from .controllers import PID, _check_bound, _check_dt, _pid_law, bounded, bounded_inverse, integrate_error
+from .controllers import PID, _check_bound, _check_dt, _pid_law, bounded, bounded_inverse
 from .fuzzy import INTEGRAL_FORMS
 
 __all__ = ["FuzzyGainPID", "build_fgs_pid", "KP_RULES", "KD_RULES", "ALPHA_RULES", "DEFUZZIFICATIONS", "SETS"]
@@ -283,24 +283,12 @@ class FuzzyGainPID(nn.Module):
 
     def _law(self, state, ref, meas, feedforward: str):
         (q_d, qd_d, _), (q, qd) = ref, meas
-        e, ed = q_d - q, qd_d - qd
-        kp, ki, kd, alpha = self.scheduled_gains(e, ed)
-        if self.integral == "positional":
-            u, state, info = _pid_law(self, kp, ki, kd, state, ref, meas, feedforward)
-            return u, state, dict(info, alpha=alpha)
-        z = state["integral"]  # z = ∫ K_i e dt already carries the integral gain
-        u = torch.addcmul(kp * e + z, kd, ed)
-        if feedforward == "position":
-            u = u + q_d
-        high = low = None
-        if self.output_limit is not None:
-            high, low = u >= self.output_limit, u <= -self.output_limit
-            u = torch.clamp(u, -self.output_limit, self.output_limit)
-        z = integrate_error(z, ki * e, self.dt, math.inf, high, low)
-        if math.isfinite(self.integral_limit):  # |z| ≤ integral_limit · K_i,min: the positional clamp's weakest reach
-            bound = self.integral_limit * self.integral_gain_floor.to(z.dtype)
-            z = torch.maximum(torch.minimum(z, bound), -bound)
-        return u, {"integral": z}, {"Kp": kp, "Ki": ki, "Kd": kd, "alpha": alpha}
+        kp, ki, kd, alpha = self.scheduled_gains(q_d - q, qd_d - qd)
+        incremental, bound = self.integral == "incremental", None
+        if incremental and math.isfinite(self.integral_limit):  # |z| ≤ integral_limit · K_i,min: the positional
+            bound = self.integral_limit * self.integral_gain_floor.to(q.dtype)  # clamp's reach at the weakest K_i
+        u, state, info = _pid_law(self, kp, ki, kd, state, ref, meas, feedforward, incremental, bound)
+        return u, state, dict(info, alpha=alpha)
 
 
 def build_fgs_pid(section: dict, nominal: RobotModel, mode: str, dt: float,

@@ -54,10 +54,6 @@ def run_report(run_path, status: str | None, scenarios: list, results: list[dict
     return lines + _skipped(skipped)
 
 
-def g0_rmse(grids: list[dict]) -> dict:
-    return grids[0]["rmse"]
-
-
 def grid_report(results: list[dict], main: str | None = None) -> list[str]:
     """Per cell of a robustness grid (over the runs ``results`` of it): whether the optimal row tracks it, its
     RMSE, the main controller's RMSE (mean over runs), their ratio and in how many runs the controller lost the
@@ -65,10 +61,9 @@ def grid_report(results: list[dict], main: str | None = None) -> list[str]:
     grids = [r.get("grid") for r in results]
     if not grids[0] or "feasible" not in grids[0]:
         return []
-    if main is None:
-        main = role("proposed") if role("proposed") in g0_rmse(grids) else next(n for n in g0_rmse(grids)
-                                                                                 if n != OPTIMAL)
     g0, k = grids[0], len(grids)
+    if main is None:
+        main = role("proposed") if role("proposed") in g0["rmse"] else next(n for n in g0["rmse"] if n != OPTIMAL)
     axes = list(g0["points"][0])
     lines = [f"Per cell: the optimal row (the best input on that arm) tracks it when its RMSE is within "
              f"{100 * FEASIBLE_FRACTION:g} % of not moving on every joint; RMSE mean over joints"
@@ -86,7 +81,7 @@ def grid_report(results: list[dict], main: str | None = None) -> list[str]:
                      + f" | {'yes' if g0['feasible'][c] else 'no'} | {_num(opt)} | {_num(mean)} | {_num(ratio)} | "
                      + (f"{lost}/{len(values)}" if k > 1 else ("yes" if lost else "no")) + " |")
     lost_feasible = [c for c in range(len(g0["points"])) if g0["feasible"][c]
-                     and any(g["lost"].get(main, [False] * (c + 1))[c] for g in grids)]
+                     and any(main in g["lost"] and g["lost"][main][c] for g in grids)]
     lines += ["", f"{sum(g0['feasible'])} of {len(g0['points'])} cells are tracked by the optimal row; {main} loses "
               f"{len(lost_feasible)} of them" + (" in some run" if k > 1 else "") + ".", ""]
     return lines
